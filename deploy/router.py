@@ -1,0 +1,40 @@
+"""``mannequin router``: a Zenoh router in-process from Python (the PyPI wheel needs no extra binary)."""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+from shared.errors import MannequinError
+from shared.session import DEFAULT_ROUTER_ENDPOINT, make_zenoh_config, open_session
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mannequin router", description=__doc__)
+    p.add_argument("--config", "--zenoh-config", dest="config", metavar="FILE",
+                   help="standard Zenoh JSON5 router config (e.g. deploy/zenoh/router.json5)")
+    p.add_argument("--listen", metavar="ENDPOINT", action="append",
+                   help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER_ENDPOINT} without --config)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    listen = args.listen or (None if args.config else [DEFAULT_ROUTER_ENDPOINT])
+    try:
+        conf = make_zenoh_config(config_file=args.config, mode="router", connect=None if args.config else [],
+                                 listen=listen)
+        session = open_session(conf)
+    except MannequinError as exc:
+        print(f"mannequin router: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"mannequin router: ready, zid {session.zid()}, listening on {', '.join(listen or ['(from config)'])}",
+          flush=True)
+    stop.wait()
+    session.close()
+    return 0

@@ -1,0 +1,1 @@
+"""The contract every service shares: messages, key expressions, rig configuration, sessions, geometry."""

@@ -1,0 +1,381 @@
+"""Typed rig configuration: a TOML file decoded into validated msgspec Structs.
+
+Every parameter has a type, a default, a one-line description and its constraints; unknown keys are
+errors (a typo in a rig file must not become a silent default). :func:`load_rig` raises one
+:class:`ConfigError` that names the file, the key and what is wrong.
+
+Relative paths inside a rig file are relative to the folder of that file (see :meth:`RigConfig.resolve`).
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import re
+from pathlib import Path
+from typing import Annotated, Literal
+
+import msgspec
+import numpy as np
+
+from .errors import ConfigError
+from .keys import check_rig_name
+
+PROJECT_ROOT = Path(__file__).resolve().parent.parent
+RIGS_DIR = PROJECT_ROOT / "deploy" / "rigs"
+DEFAULT_RIG = RIGS_DIR / "sim.toml"
+
+
+def _m(description: str, **constraints) -> msgspec.Meta:
+    return msgspec.Meta(description=description, **constraints)
+
+
+def _d(value):
+    """Default for a list-valued field (msgspec wants a factory for mutable defaults)."""
+    return msgspec.field(default_factory=lambda: copy.deepcopy(value))
+
+
+Unit = Annotated[float, _m("a value in [0, 1]", ge=0.0, le=1.0)]
+UV = Annotated[list[Unit], msgspec.Meta(min_length=2, max_length=2)]
+Polygon = Annotated[list[UV], _m("polygon in the (u, v) domain, at least 3 corners", min_length=3)]
+Range = Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)]
+Vec3 = Annotated[list[float], msgspec.Meta(min_length=3, max_length=3)]
+Positive = Annotated[float, msgspec.Meta(gt=0.0)]
+NonNeg = Annotated[float, msgspec.Meta(ge=0.0)]
+
+
+class Section(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """Base of every config table: unknown keys are errors."""
+
+
+def _check_range(name: str, r: list[float]) -> None:
+    if not (math.isfinite(r[0]) and math.isfinite(r[1]) and r[0] < r[1]):
+        raise ValueError(f"`{name}` must be [low, high] with low < high, got {r}")
+
+
+# ----------------------------------------------------------------------------------------------------
+
+class RigInfo(Section):
+    """Which rig this is."""
+
+    name: Annotated[str, _m("rig name: the <rig> chunk of every key expression")] = "sim"
+    description: str = ""
+    virtual: Annotated[bool, _m("true: the simulation stands in for the hardware")] = True
+
+    def __post_init__(self) -> None:
+        try:
+            check_rig_name(self.name)
+        except ConfigError as exc:  # msgspec reports ValueError with the key path
+            raise ValueError(str(exc)) from None
+
+
+class SensorCalibration(Section):
+    """Raw ADC counts → kPa gauge: pressure_kpa = (counts - offset_counts) * kpa_per_count."""
+
+    offset_counts: Annotated[float, _m("ADC reading at atmosphere")] = 409.6
+    kpa_per_count: Annotated[float, _m("gain, kPa per ADC count", gt=0.0)] = 100.0 / 3276.8
+
+
+class PidGains(Section):
+    """PID gains of one pressure loop (output is motor duty in [-1, 1])."""
+
+    kp: Annotated[float, _m("proportional gain, duty per kPa", ge=0.0)] = 0.08
+    ki: Annotated[float, _m("integral gain, duty per kPa·s", ge=0.0)] = 0.02
+    kd: Annotated[float, _m("derivative gain on measurement, duty per kPa/s", ge=0.0)] = 0.0
+
+
+class Chamber(Section):
+    """One independent pressure channel (a chamber, or chambers sharing one airway)."""
+
+    name: Annotated[str, _m("chamber name, e.g. chest")]
+    channel: Annotated[int, _m("microcontroller channel index", ge=0, le=63)]
+    min_kpa: Annotated[float, _m("lowest setpoint accepted, kPa gauge")] = 0.0
+    max_kpa: Annotated[float, _m("highest setpoint accepted, kPa gauge", gt=0.0)] = 20.0
+    hard_max_kpa: Annotated[float, _m("measured pressure that trips the over-pressure fault", gt=0.0)] = 25.0
+    footprint_uv: Annotated[Polygon, _m("where the chamber pushes on the skin (simulation)")] = _d([
+        [0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.1, 0.9]])
+    region_uv: Annotated[Polygon, _m("the optimizer's sub-region of this chamber (regions cover the domain)")] = _d([
+        [0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    sensor: SensorCalibration = msgspec.field(default_factory=SensorCalibration)
+    pid: PidGains | None = None
+
+    def __post_init__(self) -> None:
+        if not re.match(r"^[a-z][a-z0-9_]{0,31}$", self.name):
+            raise ValueError(f"`name` {self.name!r} must be lower-case letters, digits or '_'")
+        if not (self.min_kpa < self.max_kpa <= self.hard_max_kpa):
+            raise ValueError(
+                f"chamber {self.name!r}: need min_kpa < max_kpa <= hard_max_kpa, "
+                f"got {self.min_kpa} / {self.max_kpa} / {self.hard_max_kpa}")
+
+
+class RoiConfig(Section):
+    """The region of interest and its planar (u, v) parameterisation, in the mannequin frame."""
+
+    x_range_m: Annotated[Range, _m("x (body's right → left) mapped to u in [0, 1]")] = _d([-0.15, 0.15])
+    y_range_m: Annotated[Range, _m("y (down → up) mapped to v in [0, 1]")] = _d([-0.10, 0.22])
+    z_range_m: Annotated[Range, _m("depth kept when cropping scans")] = _d([-0.05, 0.35])
+    control_points: Annotated[list[Annotated[int, msgspec.Meta(ge=4, le=64)]],
+                              _m("B-spline control points (u, v)", min_length=2, max_length=2)] = _d([14, 14])
+    sample_grid: Annotated[list[Annotated[int, msgspec.Meta(ge=2, le=200)]],
+                           _m("samples (u, v) taken on the fitted surface", min_length=2, max_length=2)] = _d([13, 25])
+
+    def __post_init__(self) -> None:
+        for name in ("x_range_m", "y_range_m", "z_range_m"):
+            _check_range(name, getattr(self, name))
+
+    def to_uv(self, points_m: np.ndarray) -> np.ndarray:
+        """Mannequin-frame points (N, 3) → (N, 2) (u, v)."""
+        p = np.asarray(points_m, dtype=np.float64)
+        (x0, x1), (y0, y1) = self.x_range_m, self.y_range_m
+        return np.column_stack(((p[:, 0] - x0) / (x1 - x0), (p[:, 1] - y0) / (y1 - y0)))
+
+    def from_uv(self, uv: np.ndarray) -> np.ndarray:
+        """(N, 2) (u, v) → (N, 2) (x, y) in metres."""
+        uv = np.asarray(uv, dtype=np.float64)
+        (x0, x1), (y0, y1) = self.x_range_m, self.y_range_m
+        return np.column_stack((x0 + uv[:, 0] * (x1 - x0), y0 + uv[:, 1] * (y1 - y0)))
+
+
+class ControlConfig(Section):
+    """The bridge's pressure loop and settled detector."""
+
+    rate_hz: Annotated[float, _m("control loop rate", ge=1.0, le=1000.0)] = 30.0
+    pid: PidGains = msgspec.field(default_factory=PidGains)
+    integral_limit: Annotated[float, _m("anti-windup clamp on the integral term, in duty", gt=0.0)] = 0.5
+    output_limit: Annotated[float, _m("largest motor duty the loop commands", gt=0.0, le=1.0)] = 1.0
+    derivative_filter_s: Annotated[float, _m("low-pass time constant on the derivative", ge=0.0)] = 0.05
+    settle_tol_kpa: Annotated[float, _m("settled: every chamber within this of its setpoint", gt=0.0)] = 0.3
+    settle_dwell_s: Annotated[float, _m("settled: ... for at least this long", ge=0.0)] = 0.5
+
+
+class SerialConfig(Section):
+    """The serial link to the microcontroller (any pyserial URL works: /dev/ttyACM0, loop://, socket://)."""
+
+    port: Annotated[str, _m("device path or pyserial URL; the emulator links its pty here")] = \
+        "/tmp/mannequin-sim/tty"
+    baud: Annotated[int, _m("baud rate (ignored by a pty)", gt=0)] = 1_000_000
+    timeout_s: Annotated[float, _m("read timeout of one poll", gt=0.0, le=5.0)] = 0.02
+    reconnect_s: Annotated[float, _m("wait between reconnect attempts", gt=0.0, le=60.0)] = 0.5
+
+
+class SafetyConfig(Section):
+    """Safety supervisor limits (independent of the PID)."""
+
+    firmware_watchdog_ms: Annotated[int, _m("firmware stops its motors after this long without a command",
+                                            ge=10, le=10_000)] = 250
+    stale_report_ticks: Annotated[int, _m("control ticks without a sensor report → fault", ge=1)] = 5
+    crc_storm_per_s: Annotated[int, _m("CRC errors per second that count as a lost link", ge=1)] = 50
+    vent_duty: Annotated[float, _m("motor duty used to retract/vent on over-pressure", ge=-1.0, lt=0.0)] = -1.0
+
+
+class ZenohConfig(Section):
+    """How services reach each other. A Zenoh JSON5 file, when given, wins over the fields below."""
+
+    config: Annotated[str, _m("path to a standard Zenoh JSON5 config; empty: the defaults below")] = ""
+    mode: Literal["peer", "client", "router"] = "peer"
+    connect: Annotated[list[str], _m("endpoints to connect to, e.g. tcp/127.0.0.1:7447")] = _d(["tcp/127.0.0.1:7447"])
+    # Peers must listen on an address the others can reach: with Zenoh's default (tcp/[::]:0) peers on
+    # loopback in a container never met (the router assumed a direct link that did not exist).
+    listen: Annotated[list[str], _m("endpoints to listen on (peer mode)")] = _d(["tcp/127.0.0.1:0"])
+
+
+class VirtualScannerConfig(Section):
+    """Noise model of the virtual structured-light scanner."""
+
+    depth_noise_mm: Annotated[float, _m("depth noise sigma", ge=0.0, le=5.0)] = 0.2
+    dropout: Annotated[float, _m("share of pixels randomly lost", ge=0.0, lt=1.0)] = 0.02
+    holes: Annotated[int, _m("hole patches per frame", ge=0, le=50)] = 3
+    hole_radius_mm: Annotated[float, _m("radius of a hole patch", ge=0.0)] = 12.0
+    outliers: Annotated[float, _m("share of points replaced by outliers", ge=0.0, lt=0.1)] = 0.001
+    width_px: Annotated[int, _m("image width", ge=16, le=4096)] = 320
+    height_px: Annotated[int, _m("image height", ge=16, le=4096)] = 400
+    fov_deg: Annotated[float, _m("vertical field of view", gt=1.0, lt=170.0)] = 35.0
+    seed: Annotated[int, _m("random seed", ge=0)] = 0
+
+
+class ScannerConfig(Section):
+    """Scanner source and cloud processing (DESIGN.md §2, §4)."""
+
+    source: Literal["virtual", "replay", "watch", "realsense"] = "virtual"
+    rate_hz: Annotated[float, _m("frame rate published on scanner/cloud", gt=0.0, le=100.0)] = 10.0
+    extrinsic: Annotated[list[Annotated[list[float], msgspec.Meta(min_length=4, max_length=4)]],
+                         _m("4x4 scanner → mannequin transform, metres", min_length=4, max_length=4)] = _d([
+        [1.0, 0.0, 0.0, 0.0],
+        [0.0, -1.0, 0.0, 0.06],
+        [0.0, 0.0, -1.0, 0.9],
+        [0.0, 0.0, 0.0, 1.0],
+    ])
+    replay_path: Annotated[str, _m("replay: a folder or a file of PLY/PCD/OBJ scans")] = ""
+    replay_loop: bool = True
+    watch_dir: Annotated[str, _m("watch: folder the vendor software exports scans into")] = ""
+    crop_min_m: Annotated[Vec3, _m("RoI box lower corner, mannequin frame")] = _d([-0.20, -0.12, -0.05])
+    crop_max_m: Annotated[Vec3, _m("RoI box upper corner, mannequin frame")] = _d([0.20, 0.26, 0.35])
+    outlier_neighbors: Annotated[int, _m("statistical outlier removal: neighbours (0 = off)", ge=0)] = 20
+    outlier_std_ratio: Annotated[float, _m("statistical outlier removal: std ratio", gt=0.0)] = 2.5
+    voxel_m: Annotated[float, _m("voxel size for downsampling (0 = off)", ge=0.0)] = 0.002
+    max_points: Annotated[int, _m("point budget after downsampling (0 = no limit)", ge=0)] = 60_000
+    normals_radius_m: Annotated[float, _m("normal estimation radius (0 = no normals)", ge=0.0)] = 0.01
+    virtual: VirtualScannerConfig = msgspec.field(default_factory=VirtualScannerConfig)
+
+    def __post_init__(self) -> None:
+        t = np.asarray(self.extrinsic, dtype=float)
+        if not np.isfinite(t).all():
+            raise ValueError("`extrinsic` holds a non-finite value")
+        r = t[:3, :3]
+        if not np.allclose(t[3], [0, 0, 0, 1]) or not np.allclose(r @ r.T, np.eye(3), atol=1e-6) \
+                or np.linalg.det(r) < 0:
+            raise ValueError("`extrinsic` must be a rigid 4x4 transform (orthonormal rotation, last row 0 0 0 1)")
+        if any(lo >= hi for lo, hi in zip(self.crop_min_m, self.crop_max_m)):
+            raise ValueError("`crop_min_m` must be below `crop_max_m` on every axis")
+
+    def extrinsic_np(self) -> np.ndarray:
+        return np.asarray(self.extrinsic, dtype=np.float64)
+
+
+class SimulationConfig(Section):
+    """The virtual rig: skin model, settling and geometry (DESIGN.md §6)."""
+
+    core_full_mesh: Annotated[str, _m("full base body (rigid core)")] = "../../data/bodies/mannequin_base_full.ply"
+    core_roi_mesh: Annotated[str, _m("RoI patch of the base body")] = "../../data/bodies/mannequin_base_roi.ply"
+    nodes: Annotated[int, _m("skin mesh resolution (nodes)", ge=100, le=20_000)] = 1500
+    shear_modulus_kpa: Annotated[float, _m("Ogden shear modulus (Dragon Skin 20)", gt=0.0)] = 75.449
+    ogden_alpha: Annotated[float, _m("Ogden exponent (Dragon Skin 20)", gt=0.0)] = 5.836
+    thickness_mm: Annotated[float, _m("skin thickness", gt=0.0)] = 6.0
+    prestretch: Annotated[float, _m("in-plane pre-stretch of the stitched-on skin", ge=1.0, le=1.5)] = 1.03
+    settle_tau_s: Annotated[float, _m("first-order settling time constant, real seconds", ge=0.0)] = 3.0
+    time_scale: Annotated[float, _m("simulated seconds per wall second (>1 runs faster)", gt=0.0)] = 1.0
+    hysteresis_mm: Annotated[float, _m("backlash-style hysteresis on the visible shape", ge=0.0)] = 0.0
+    surface_rate_hz: Annotated[float, _m("sim/surface publication rate", gt=0.0, le=100.0)] = 10.0
+    seed: Annotated[int, _m("random seed of the simulation", ge=0)] = 0
+
+
+class OptimizerConfig(Section):
+    """The deformation-control algorithm (DESIGN.md §5)."""
+
+    solver: Literal["hybrid", "gds", "incremental"] = "hybrid"
+    delta_kpa: Annotated[float, _m("forward-difference step Δ", gt=0.0)] = 1.0
+    broyden_lambda: Annotated[float, _m("Broyden step length λ", gt=0.0, le=1.0)] = 0.1
+    tau: Annotated[float, _m("stop when |D_{i+1} - D_i| / D_{i+1} <= tau", gt=0.0, lt=1.0)] = 0.01
+    max_steps: Annotated[int, _m("i_max, most descent steps", ge=1, le=1000)] = 25
+    normal_weight: Annotated[float, _m("ϖ, weight of the normal term in D", ge=0.0)] = 3e-3
+    cond_max: Annotated[float, _m("condition-number guard of the Jacobian inverse", gt=1.0)] = 1e6
+    pose_mode: Literal["free", "bounded", "fixed"] = "bounded"
+    pose_bound_deg: Annotated[float, _m("bounded pose: largest rotation from the initial alignment", ge=0.0)] = 5.0
+    pose_bound_mm: Annotated[float, _m("bounded pose: largest translation from the initial alignment", ge=0.0)] = 15.0
+    incremental_step: Annotated[float, _m("baseline step, in units of Δ", gt=0.0)] = 1.0
+    run_dir: Annotated[str, _m("where job run folders go")] = "../../runs"
+
+
+def _default_chambers() -> list[Chamber]:
+    rect = lambda u0, u1, v0, v1: [[u0, v0], [u1, v0], [u1, v1], [u0, v1]]  # noqa: E731
+    return [
+        Chamber(name="chest", channel=0, footprint_uv=rect(0.10, 0.90, 0.62, 0.92), region_uv=rect(0, 1, 0.61, 1)),
+        Chamber(name="upper_waist", channel=1, footprint_uv=rect(0.10, 0.90, 0.36, 0.60),
+                region_uv=rect(0, 1, 0.35, 0.61)),
+        Chamber(name="lower_waist", channel=2, footprint_uv=rect(0.10, 0.90, 0.08, 0.34),
+                region_uv=rect(0, 1, 0, 0.35)),
+        Chamber(name="belly", channel=3, footprint_uv=rect(0.30, 0.70, 0.12, 0.52),
+                region_uv=rect(0.28, 0.72, 0.10, 0.54)),
+    ]
+
+
+class RigConfig(Section):
+    """A whole rig: chambers, control, link, safety, scanner, Zenoh, simulation, optimizer."""
+
+    rig: RigInfo = msgspec.field(default_factory=RigInfo)
+    chambers: Annotated[list[Chamber], msgspec.Meta(min_length=1, max_length=64)] = \
+        msgspec.field(default_factory=_default_chambers)
+    roi: RoiConfig = msgspec.field(default_factory=RoiConfig)
+    control: ControlConfig = msgspec.field(default_factory=ControlConfig)
+    serial: SerialConfig = msgspec.field(default_factory=SerialConfig)
+    safety: SafetyConfig = msgspec.field(default_factory=SafetyConfig)
+    zenoh: ZenohConfig = msgspec.field(default_factory=ZenohConfig)
+    scanner: ScannerConfig = msgspec.field(default_factory=ScannerConfig)
+    simulation: SimulationConfig = msgspec.field(default_factory=SimulationConfig)
+    optimizer: OptimizerConfig = msgspec.field(default_factory=OptimizerConfig)
+    base_dir: Annotated[str, _m("set by load_rig: folder relative paths are resolved against")] = ""
+
+    def __post_init__(self) -> None:
+        names = [c.name for c in self.chambers]
+        channels = [c.channel for c in self.chambers]
+        for what, values in (("name", names), ("channel", channels)):
+            dup = sorted({v for v in values if values.count(v) > 1})
+            if dup:
+                raise ValueError(f"`chambers`: {what} used twice: {dup}")
+
+    # convenience views -------------------------------------------------------------------------------
+    @property
+    def name(self) -> str:
+        return self.rig.name
+
+    @property
+    def k(self) -> int:
+        """Number of independent chambers."""
+        return len(self.chambers)
+
+    @property
+    def chamber_names(self) -> list[str]:
+        return [c.name for c in self.chambers]
+
+    def min_kpa(self) -> np.ndarray:
+        return np.array([c.min_kpa for c in self.chambers], dtype=np.float64)
+
+    def max_kpa(self) -> np.ndarray:
+        return np.array([c.max_kpa for c in self.chambers], dtype=np.float64)
+
+    def hard_max_kpa(self) -> np.ndarray:
+        return np.array([c.hard_max_kpa for c in self.chambers], dtype=np.float64)
+
+    def resolve(self, path: str | Path) -> Path:
+        """A path from this config: absolute as given, relative to the rig file's folder otherwise."""
+        p = Path(path).expanduser()
+        if p.is_absolute():
+            return p
+        return (Path(self.base_dir) if self.base_dir else RIGS_DIR) / p
+
+    def check_pressures(self, pressure_kpa, *, what: str = "setpoint") -> np.ndarray:
+        """Return the vector as an array if every value is finite and inside its chamber's limits.
+
+        Raises ValueError naming the chamber otherwise; callers reject, they never clamp.
+        """
+        a = np.asarray(pressure_kpa, dtype=np.float64)
+        if a.shape != (self.k,):
+            raise ValueError(f"{what} has {a.size} values, rig {self.name!r} has {self.k} chambers "
+                             f"({', '.join(self.chamber_names)})")
+        for c, x in zip(self.chambers, a):
+            if not math.isfinite(x):
+                raise ValueError(f"{what} for chamber {c.name!r} is not finite ({x})")
+            if not (c.min_kpa <= x <= c.max_kpa):
+                raise ValueError(f"{what} for chamber {c.name!r} is {x:.3f} kPa, outside its limits "
+                                 f"[{c.min_kpa}, {c.max_kpa}] kPa")
+        return a
+
+
+def _key_path(msg: str) -> tuple[str, str]:
+    """Split msgspec's "what - at `$.a.b[0]`" into ("a.b[0]", "what")."""
+    m = re.search(r"^(.*) - at `\$\.?(.*)`$", msg)
+    if m:
+        return m.group(2) or "(top level)", m.group(1)
+    return "(top level)", msg
+
+
+def parse_rig(text: str | bytes, *, source: str = "<string>", base_dir: str | Path = "") -> RigConfig:
+    """Decode rig TOML text; raise ConfigError naming ``source``, the key and the problem."""
+    try:
+        cfg = msgspec.toml.decode(text, type=RigConfig)
+    except msgspec.ValidationError as exc:
+        key, what = _key_path(str(exc))
+        raise ConfigError(f"{source}: key `{key}`: {what}") from None
+    except msgspec.DecodeError as exc:
+        raise ConfigError(f"{source}: not valid TOML: {exc}") from None
+    return msgspec.structs.replace(cfg, base_dir=str(base_dir))
+
+
+def load_rig(path: str | Path | None = None) -> RigConfig:
+    """Load a rig file (default: ``deploy/rigs/sim.toml``)."""
+    p = Path(path) if path else DEFAULT_RIG
+    try:
+        data = p.read_bytes()
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read rig file: {exc.strerror or exc}") from None
+    return parse_rig(data, source=str(p), base_dir=p.resolve().parent)

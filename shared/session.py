@@ -1,0 +1,159 @@
+"""Zenoh sessions: config from a standard JSON5 file or localhost defaults, presence tokens, clean close.
+
+Defaults work on one machine without multicast (unreliable in containers and on loopback): peers
+connect to a router at ``tcp/127.0.0.1:7447`` (``mannequin router`` or the launcher runs it in-process)
+and gossip to find each other. A Zenoh JSON5 file, when given, is used as it is.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import threading
+from pathlib import Path
+from typing import Iterable
+
+import zenoh
+
+from .config import RigConfig, ZenohConfig
+from .errors import ConfigError, MannequinError
+from .keys import Keys
+
+DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
+
+
+def make_zenoh_config(
+    zc: ZenohConfig | None = None,
+    *,
+    config_file: str | Path | None = None,
+    mode: str | None = None,
+    connect: Iterable[str] | None = None,
+    listen: Iterable[str] | None = None,
+    base_dir: str | Path | None = None,
+) -> zenoh.Config:
+    """Build a ``zenoh.Config``: the JSON5 file if one is named, else the rig's fields, else defaults.
+
+    Explicit ``mode``/``connect``/``listen`` arguments override what the file or the rig says.
+    """
+    zc = zc or ZenohConfig()
+    path = config_file or zc.config
+    if path:
+        p = Path(path)
+        if not p.is_absolute() and base_dir:
+            p = Path(base_dir) / p
+        try:
+            conf = zenoh.Config.from_file(str(p))
+        except Exception as exc:  # zenoh raises ZError with the parser's message
+            raise ConfigError(f"{p}: not a usable Zenoh config: {exc}") from None
+    else:
+        conf = zenoh.Config()
+        conf.insert_json5("scouting/multicast/enabled", "false")
+        mode = mode or zc.mode
+        connect = zc.connect if connect is None else connect
+        listen = zc.listen if listen is None else listen
+    try:
+        if mode:
+            conf.insert_json5("mode", json.dumps(mode))
+        if connect is not None:
+            conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+        if listen is not None:
+            conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    except Exception as exc:
+        raise ConfigError(f"Zenoh config: {exc}") from None
+    return conf
+
+
+def router_config(listen: Iterable[str] = (DEFAULT_ROUTER_ENDPOINT,)) -> zenoh.Config:
+    """Config of an in-process router listening on ``listen`` (no multicast, connects to nothing)."""
+    return make_zenoh_config(mode="router", connect=[], listen=list(listen))
+
+
+def open_session(conf: zenoh.Config) -> zenoh.Session:
+    """Open a session or raise MannequinError with Zenoh's reason (e.g. a port already in use)."""
+    try:
+        return zenoh.open(conf)
+    except Exception as exc:
+        raise MannequinError(f"cannot open a Zenoh session: {exc}") from None
+
+
+class ServiceSession:
+    """A Zenoh session of one named service with its liveliness token ``health/<service>``.
+
+    Use as a context manager; ``close()`` is idempotent and undeclares everything it declared.
+    """
+
+    def __init__(self, service: str, keys: Keys, conf: zenoh.Config):
+        self.service = service
+        self.keys = keys
+        self.session = open_session(conf)
+        self._lock = threading.Lock()
+        self._closed = False
+        self._declared: list = []
+        try:
+            self.token = self.session.liveliness().declare_token(keys.health(service))
+        except Exception:
+            self.session.close()
+            raise
+        self._declared.append(self.token)
+
+    def track(self, entity):
+        """Remember a declared publisher/subscriber/queryable so close() undeclares it first."""
+        self._declared.append(entity)
+        return entity
+
+    def close(self) -> None:
+        with self._lock:
+            if self._closed:
+                return
+            self._closed = True
+        for entity in reversed(self._declared):
+            try:
+                entity.undeclare()
+            except Exception:  # already undeclared or session gone: nothing left to release
+                pass
+        self._declared.clear()
+        self.session.close()
+
+    def __enter__(self) -> "ServiceSession":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+
+def services_present(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> list[str]:
+    """Names of the services whose liveliness token of this rig is alive, sorted."""
+    names = set()
+    for reply in session.liveliness().get(keys.health_all, timeout=timeout_s):
+        if reply.ok is not None:
+            try:
+                names.add(keys.service_of_health_key(str(reply.ok.key_expr)))
+            except ValueError:
+                continue
+    return sorted(names)
+
+
+# ----------------------------------------------------------------------------------------------------
+# command-line flags shared by every service
+
+def add_zenoh_arguments(parser: argparse.ArgumentParser) -> None:
+    """The Zenoh flags every service takes."""
+    g = parser.add_argument_group("zenoh")
+    g.add_argument("--zenoh-config", metavar="FILE", help="standard Zenoh JSON5 config file (wins over the rig's)")
+    g.add_argument("--connect", metavar="ENDPOINT", action="append",
+                   help=f"endpoint to connect to (repeatable; default from the rig, {DEFAULT_ROUTER_ENDPOINT})")
+    g.add_argument("--listen", metavar="ENDPOINT", action="append", help="endpoint to listen on (repeatable)")
+    g.add_argument("--mode", choices=["peer", "client", "router"], help="Zenoh mode (default from the rig: peer)")
+
+
+def zenoh_config_from_args(args: argparse.Namespace, rig: RigConfig | None = None) -> zenoh.Config:
+    """A ``zenoh.Config`` from the shared flags, falling back to the rig's ``[zenoh]`` table."""
+    zc = rig.zenoh if rig is not None else ZenohConfig()
+    return make_zenoh_config(
+        zc,
+        config_file=getattr(args, "zenoh_config", None),
+        mode=getattr(args, "mode", None),
+        connect=getattr(args, "connect", None),
+        listen=getattr(args, "listen", None),
+        base_dir=(rig.base_dir or None) if rig is not None else None,
+    )

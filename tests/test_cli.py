@@ -1,0 +1,28 @@
+"""The ``mannequin`` command."""
+
+import subprocess
+
+from shared.cli import COMMANDS
+from tests.support import ROOT, mannequin
+
+
+def run(*args, timeout=60):
+    return subprocess.run(mannequin(*args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+
+
+def test_help_lists_every_command():
+    out = run("--help")
+    assert out.returncode == 0
+    for name in COMMANDS:
+        assert f"  {name} " in out.stdout
+
+
+def test_unknown_command_is_an_error():
+    out = run("fly")
+    assert out.returncode == 2 and "invalid choice" in out.stderr
+
+
+def test_status_reports_without_services(router):
+    out = run("status", "--connect", router, "--timeout", "0.5")
+    assert out.returncode == 0, out.stderr
+    assert "rig 'sim': 0 service(s) present" in out.stdout
