@@ -79,6 +79,11 @@ class SkinModel:
         self._fe = fe
         self._mu_pa = params.shear_modulus_kpa * 1e3
         self._k_contact = params.contact_stiffness_kpa_per_mm * 1e6  # Pa/m
+        # The stitching carries the pre-tension's reaction at rest (a constant load), so the
+        # unpressurised skin lies exactly on the core even over its concave spots.
+        self._rest_force = np.zeros(self._nf)
+        if params.pre_stretch != 1.0:
+            self._rest_force = self.energy(rest, np.zeros(len(tris)), 1)[1]
         self._last_x: np.ndarray | None = None
         self._last_p: np.ndarray | None = None
 
@@ -127,6 +132,9 @@ class SkinModel:
         e_el, g_el, h_el = ogden_membrane(x, self._tris, self._b, self._vol0, self._mu_pa, self.params.ogden_alpha, want >= 2)
         vol, g_v, h_v = prism_volumes(x, self._rest, self._tris, want >= 2)
         energy = e_el - float(np.dot(p_tri_pa, vol))
+        rest_force = getattr(self, "_rest_force", None)
+        if rest_force is not None:
+            energy -= float(np.dot(rest_force, (x - self._rest).ravel()[self._free_dof_global]))
         gap = np.einsum("ij,ij->i", x - self._rest, self._normals)
         pen = np.minimum(gap, 0.0)
         ka = self._k_contact * self._node_area
@@ -137,6 +145,8 @@ class SkinModel:
         g = np.bincount(self._edof.ravel(), ge.ravel(), minlength=3 * self.n_nodes)
         g += ((ka * pen)[:, None] * self._normals).ravel()
         g_free = g[self._free_dof_global]
+        if rest_force is not None:
+            g_free = g_free - rest_force
         if want == 1:
             return energy, g_free
         he = h_el - p_tri_pa[:, None, None] * h_v

@@ -11,7 +11,7 @@ class SkinParams:
 
     shear_modulus_kpa: float = 75.449  # Dragon Skin 20, one-term Ogden
     ogden_alpha: float = 5.836
-    thickness_m: float = 0.006  # unstretched skin thickness (calibrated, see docs/skin.md)
+    thickness_m: float = 0.010  # unstretched skin + bladder wall (calibrated, see docs/skin.md)
     pre_stretch: float = 1.03  # isotropic in-plane stretch of the skin as mounted on the core
     opening_pressure_kpa: float = 2.0  # below this a chamber does not lift the stitched skin
     opening_smoothing_kpa: float = 1.0  # width of the C1 ramp around the opening pressure

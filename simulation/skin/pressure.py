@@ -22,6 +22,14 @@ def _skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _cross(u: np.ndarray, v: np.ndarray) -> np.ndarray:  # faster than np.cross on (n, 3)
+    out = np.empty_like(u)
+    out[:, 0] = u[:, 1] * v[:, 2] - u[:, 2] * v[:, 1]
+    out[:, 1] = u[:, 2] * v[:, 0] - u[:, 0] * v[:, 2]
+    out[:, 2] = u[:, 0] * v[:, 1] - u[:, 1] * v[:, 0]
+    return out
+
+
 def prism_volumes(x: np.ndarray, rest: np.ndarray, tris: np.ndarray, want_hessian: bool = True):
     """Signed volumes (T,) between each core triangle and its skin triangle, with d/dx (T, 9) and d2/dx2."""
     pts = np.concatenate([x[tris], rest[tris]], axis=1)  # (T, 6, 3)
@@ -31,10 +39,13 @@ def prism_volumes(x: np.ndarray, rest: np.ndarray, tris: np.ndarray, want_hessia
     for w, (p, q, r) in _TERMS:
         P, Q, R = pts[:, p], pts[:, q], pts[:, r]
         c = w / 6.0
-        vol += c * np.einsum("ti,ti->t", P, np.cross(Q, R))
-        for slot, (u, v) in ((p, (Q, R)), (q, (R, P)), (r, (P, Q))):
+        qr = _cross(Q, R)
+        vol += c * (P[:, 0] * qr[:, 0] + P[:, 1] * qr[:, 1] + P[:, 2] * qr[:, 2])
+        if p < 3:
+            grad[:, p] += c * qr
+        for slot, (u, v) in ((q, (R, P)), (r, (P, Q))):
             if slot < 3:
-                grad[:, slot] += c * np.cross(u, v)
+                grad[:, slot] += c * _cross(u, v)
         if want_hessian:
             # d2/dP dQ of P.(Q x R) = -skew(R), and cyclically.
             for s1, s2, third in ((p, q, R), (q, r, P), (r, p, Q)):
