@@ -1,0 +1,166 @@
+"""The launcher: readiness by line and liveliness, restart with back-off, giving up, clean shutdown."""
+
+from __future__ import annotations
+
+import io
+import signal
+import sys
+import threading
+
+import pytest
+
+from deploy.launcher import RestartPolicy, Stack, default_services, load_stack_file, service_names
+from shared.config import load_rig, RIGS_DIR
+from shared.errors import ConfigError
+from tests.deploy.helpers import FAKE, fake_spec, pid_alive, starts
+from tests.support import PYTHON, Proc, free_tcp_port, mannequin, wait_until
+
+
+class _Buf(io.StringIO):
+    """A StringIO that is safe to read while the launcher writes."""
+
+    def __init__(self):
+        super().__init__()
+        self.lock = threading.Lock()
+
+    def write(self, s):
+        with self.lock:
+            return super().write(s)
+
+    def text(self):
+        with self.lock:
+            return self.getvalue()
+
+
+def _stack(tmp_path, specs, **kw):
+    endpoint = kw.pop("endpoint")
+    return Stack(load_rig(), endpoint=endpoint, services=specs, log_dir=tmp_path / "logs", out=kw.pop("out", None),
+                 **kw)
+
+
+def test_services_of_virtual_and_real_rigs():
+    sim = load_rig()
+    lab = load_rig(RIGS_DIR / "lab-example.toml")
+    assert service_names(sim) == ["sim", "bridge", "scanner", "optimizer"]
+    assert service_names(lab) == ["bridge", "scanner", "optimizer"]
+    assert service_names(sim, ["optimizer", "sim"]) == ["sim", "optimizer"]
+    with pytest.raises(ConfigError, match="sim not among"):
+        service_names(lab, ["sim"])
+    specs = default_services(sim, "r.toml", "tcp/127.0.0.1:7999", only=["bridge"])
+    assert [s.name for s in specs] == ["bridge"]
+    assert specs[0].argv[-5:] == ("bridge", "--rig", "r.toml", "--connect", "tcp/127.0.0.1:7999")
+    secure = default_services(lab, "r.toml", "ignored", zenoh_config="deploy/zenoh/client-tls.json5")
+    assert all(s.argv[-2:] == ("--zenoh-config", "deploy/zenoh/client-tls.json5") for s in secure)
+
+
+def test_stack_file_errors_name_the_problem(tmp_path):
+    good = tmp_path / "ok.toml"
+    good.write_text('[[service]]\nname = "a"\ncommand = ["x", "y"]\nliveliness = false\n')
+    assert load_stack_file(good)[0].argv == ("x", "y")
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[[service]]\nname = "a"\ncommand = "x y"\n')
+    with pytest.raises(ConfigError, match=r"service\[0\] `command` must be a non-empty list"):
+        load_stack_file(bad)
+    typo = tmp_path / "typo.toml"
+    typo.write_text('[[service]]\nname = "a"\ncommand = ["x"]\nliveness = true\n')
+    with pytest.raises(ConfigError, match="unknown keys"):
+        load_stack_file(typo)
+
+
+def test_ready_by_line_and_liveliness_then_clean_stop(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    a, b = tmp_path / "a.jsonl", tmp_path / "b.jsonl"
+    out = _Buf()
+    stack = _stack(tmp_path, [fake_spec("alpha", endpoint, a), fake_spec("beta", endpoint, b, "--grandchild")],
+                   endpoint=endpoint, out=out)
+    with stack:
+        assert stack.wait_ready(30), out.text()
+        assert {"alpha", "beta"} <= stack.alive()
+        pids = [starts(a)[0]["pid"], starts(b)[0]["pid"], starts(b)[0]["grandchild"]]
+        assert all(pid_alive(p) for p in pids)
+    states = stack.states()
+    assert {n: st.state for n, st in states.items()} == {"alpha": "stopped", "beta": "stopped"}
+    assert states["alpha"].last_exit == 0 and states["beta"].last_exit == 0  # they exited on SIGTERM
+    assert not any(pid_alive(p) for p in pids), "a process outlived the stack"
+    assert "alpha  | mannequin alpha: ready" in out.text()
+    assert "mannequin beta: ready" in (tmp_path / "logs" / "beta.log").read_text()
+
+
+def test_crash_restarts_with_growing_backoff(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    st = tmp_path / "c.jsonl"
+    policy = RestartPolicy(backoff_initial_s=0.3, backoff_factor=2.0, max_restarts=5)
+    out = _Buf()
+    with _stack(tmp_path, [fake_spec("crashy", endpoint, st, "--crash-times", "3")], endpoint=endpoint,
+                policy=policy, out=out) as stack:
+        assert stack.wait_ready(60), out.text()
+        runs = starts(st)
+        assert [r["start"] for r in runs] == [1, 2, 3, 4]
+        gaps = [b["t"] - a["t"] for a, b in zip(runs, runs[1:])]
+        # each gap is at least the back-off (0.3, 0.6, 1.2 s) and they grow
+        for gap, backoff in zip(gaps, (0.3, 0.6, 1.2)):
+            assert gap >= backoff, (gaps, out.text())
+        assert gaps[0] < gaps[1] < gaps[2]
+        assert stack.states()["crashy"].starts == 4
+    assert "exited with code 3" in out.text() and "restarting in 1.2 s" in out.text()
+
+
+def test_gives_up_on_a_service_that_keeps_crashing(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    st, ok = tmp_path / "d.jsonl", tmp_path / "ok.jsonl"
+    policy = RestartPolicy(backoff_initial_s=0.05, max_restarts=2, window_s=60)
+    out = _Buf()
+    with _stack(tmp_path, [fake_spec("doomed", endpoint, st, "--crash-times", "99"), fake_spec("fine", endpoint, ok)],
+                endpoint=endpoint, policy=policy, out=out) as stack:
+        wait_until(lambda: stack.states()["doomed"].state == "failed", 30, "the launcher to give up")
+        assert stack.wait_ready(1) is False
+        assert len(starts(st)) == 3  # first run + 2 restarts
+        wait_until(lambda: stack.states()["fine"].state == "ready", 30, "the healthy service to stay up")
+        assert stack.failed_services == ["doomed"]
+    text = out.text()
+    assert "keeps crashing: 3 exits within 60 s (last exit code 3); giving up on it" in text
+    assert str(tmp_path / "logs" / "doomed.log") in text
+
+
+def test_sigkill_after_grace_leaves_no_orphans(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    st = tmp_path / "s.jsonl"
+    out = _Buf()
+    stack = _stack(tmp_path, [fake_spec("stubborn", endpoint, st, "--ignore-term", "--grandchild")],
+                   endpoint=endpoint, grace_s=0.5, out=out)
+    with stack:
+        assert stack.wait_ready(30), out.text()
+        rec = starts(st)[0]
+    assert "did not stop within 0.5 s: SIGKILL" in out.text()
+    assert stack.states()["stubborn"].last_exit == -signal.SIGKILL
+    assert not pid_alive(rec["pid"]) and not pid_alive(rec["grandchild"])
+
+
+def test_mannequin_up_cli_supervises_and_stops_on_sigint(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    stack_file = tmp_path / "stack.toml"
+    lines = []
+    for name in ("one", "two"):
+        cmd = [PYTHON, *FAKE, name, "--connect", endpoint, "--state", str(tmp_path / f"{name}.jsonl"), "--grandchild"]
+        lines.append(f'[[service]]\nname = "{name}"\ncommand = {cmd!r}\n'.replace("'", '"'))
+    stack_file.write_text("\n".join(lines))
+    up = Proc(mannequin("up", "--stack", str(stack_file), "--endpoint", endpoint, "--log-dir", str(tmp_path / "logs"),
+                        "--grace", "3"), "up", tmp_path)
+    try:
+        up.wait_for(r"mannequin up: ready, 2 service\(s\) \(one, two\)", 60)
+        recs = starts(tmp_path / "one.jsonl") + starts(tmp_path / "two.jsonl")
+        pids = [r["pid"] for r in recs] + [r["grandchild"] for r in recs]
+        assert len(pids) == 4 and all(pid_alive(p) for p in pids)
+        up.popen.send_signal(signal.SIGINT)  # the launcher only, as a terminal's Ctrl-C would reach it
+        assert up.popen.wait(30) == 0, up.output
+    finally:
+        up.stop()
+    assert "mannequin up: stopped" in up.output
+    assert not any(pid_alive(p) for p in pids), "orphans left behind"
+
+
+def test_up_rejects_a_bad_only(tmp_path):
+    proc = Proc(mannequin("up", "--only", "sim,nonsense", "--no-router"), "up-bad", tmp_path)
+    assert proc.popen.wait(30) == 1
+    proc.stop()
+    assert "--only: nonsense not among this rig's services" in proc.output
