@@ -146,6 +146,8 @@ class ControlConfig(Section):
     derivative_filter_s: Annotated[float, _m("low-pass time constant on the derivative", ge=0.0)] = 0.05
     settle_tol_kpa: Annotated[float, _m("settled: every chamber within this of its setpoint", gt=0.0)] = 0.3
     settle_dwell_s: Annotated[float, _m("settled: ... for at least this long", ge=0.0)] = 0.5
+    reports_per_tick: Annotated[float, _m("sensor reports asked of the firmware per control tick", ge=1.0,
+                                          le=10.0)] = 2.0
 
 
 class SerialConfig(Section):
@@ -156,6 +158,9 @@ class SerialConfig(Section):
     baud: Annotated[int, _m("baud rate (ignored by a pty)", gt=0)] = 1_000_000
     timeout_s: Annotated[float, _m("read timeout of one poll", gt=0.0, le=5.0)] = 0.02
     reconnect_s: Annotated[float, _m("wait between reconnect attempts", gt=0.0, le=60.0)] = 0.5
+    write_timeout_s: Annotated[float, _m("a write blocked this long counts as a lost link", gt=0.0, le=5.0)] = 0.1
+    hello_retry_s: Annotated[float, _m("resend HELLO / CONFIG / ESTOP when unanswered this long", gt=0.0,
+                                       le=10.0)] = 0.3
 
 
 class SafetyConfig(Section):
@@ -249,6 +254,32 @@ class SimulationConfig(Section):
     seed: Annotated[int, _m("random seed of the simulation", ge=0)] = 0
 
 
+class EmulatorConfig(Section):
+    """The microcontroller emulator of the virtual rig: syringe pneumatics, sensors, firmware timing."""
+
+    syringe_ml: Annotated[float, _m("syringe volume over the full stroke", gt=0.0)] = 100.0
+    stroke_mm: Annotated[float, _m("plunger stroke between the limit switches", gt=0.0)] = 100.0
+    dead_ml: Annotated[float, _m("syringe dead volume", ge=0.0)] = 5.0
+    tube_ml: Annotated[float, _m("tube volume between syringe and chamber", ge=0.0)] = 10.0
+    chamber_ml: Annotated[float, _m("chamber volume at atmosphere", gt=0.0)] = 100.0
+    compliance_ml_per_kpa: Annotated[float, _m("chamber volume growth per kPa", ge=0.0)] = 1.5
+    motor_speed_mm_s: Annotated[float, _m("plunger speed at full duty, no load", gt=0.0)] = 40.0
+    motor_tau_s: Annotated[float, _m("motor speed first-order lag", gt=0.0)] = 0.05
+    stall_kpa: Annotated[float, _m("pressure at which a pushing motor stalls", gt=0.0)] = 80.0
+    leak_tau_s: Annotated[float, _m("leak: pressure decay time constant at a fixed volume", gt=0.0)] = 300.0
+    home_fraction: Annotated[float, _m("plunger position at power-up, share of the stroke", ge=0.0, le=1.0)] = 0.2
+    noise_kpa: Annotated[float, _m("pressure sensor noise sigma", ge=0.0)] = 0.03
+    adc_bits: Annotated[int, _m("ADC resolution", ge=8, le=16)] = 12
+    sensor_offset_error_counts: Annotated[float, _m("true sensor offset minus the calibrated one (zeroing "
+                                                    "removes it)")] = 0.0
+    physics_dt_s: Annotated[float, _m("fixed physics step, simulated seconds", gt=0.0, le=0.01)] = 0.002
+    report_period_us: Annotated[int, _m("sensor report period until the host configures one",
+                                        ge=1000, le=1_000_000)] = 10_000
+    time_scale: Annotated[float, _m("simulated seconds per wall second (>1 runs faster)", gt=0.0,
+                                    le=100.0)] = 1.0
+    seed: Annotated[int, _m("random seed of the sensor noise and byte corruption", ge=0)] = 0
+
+
 class OptimizerConfig(Section):
     """The deformation-control algorithm (DESIGN.md §5)."""
 
@@ -294,6 +325,7 @@ class RigConfig(Section):
     simulation: SimulationConfig = msgspec.field(default_factory=SimulationConfig)
     optimizer: OptimizerConfig = msgspec.field(default_factory=OptimizerConfig)
     base_dir: Annotated[str, _m("set by load_rig: folder relative paths are resolved against")] = ""
+    emulator: EmulatorConfig = msgspec.field(default_factory=EmulatorConfig)
 
     def __post_init__(self) -> None:
         names = [c.name for c in self.chambers]
