@@ -215,14 +215,33 @@ class ScannerConfig(Section):
     watch_dir: Annotated[str, _m("watch: folder the vendor software exports scans into")] = ""
     crop_min_m: Annotated[Vec3, _m("RoI box lower corner, mannequin frame")] = _d([-0.20, -0.12, -0.05])
     crop_max_m: Annotated[Vec3, _m("RoI box upper corner, mannequin frame")] = _d([0.20, 0.26, 0.35])
-    outlier_neighbors: Annotated[int, _m("statistical outlier removal: neighbours (0 = off)", ge=0)] = 20
+    outlier_neighbors: Annotated[int, _m("statistical outlier removal: neighbours (0 = off)", ge=0)] = 12
     outlier_std_ratio: Annotated[float, _m("statistical outlier removal: std ratio", gt=0.0)] = 2.5
     voxel_m: Annotated[float, _m("voxel size for downsampling (0 = off)", ge=0.0)] = 0.002
     max_points: Annotated[int, _m("point budget after downsampling (0 = no limit)", ge=0)] = 60_000
     normals_radius_m: Annotated[float, _m("normal estimation radius (0 = no normals)", ge=0.0)] = 0.01
     virtual: VirtualScannerConfig = msgspec.field(default_factory=VirtualScannerConfig)
+    replay_files: Annotated[list[str], _m("replay: explicit scan files, played in this order (wins over "
+                                          "replay_path)")] = _d([])
+    apply_extrinsic: Annotated[bool, _m("map clouds into the mannequin frame (false: publish the scanner frame)")] = True
+    crop: Annotated[bool, _m("crop to the RoI box (and polygon, if given)")] = True
+    crop_polygon_m: Annotated[list[Annotated[list[float], msgspec.Meta(min_length=2, max_length=2)]],
+                              _m("optional RoI polygon in the mannequin (x, y) plane, metres; [] = box only")] = _d([])
+    watch_settle_s: Annotated[float, _m("watch: a file is complete once size and mtime hold this long",
+                                        ge=0.0, le=60.0)] = 0.5
+    watch_ignore_suffixes: Annotated[list[str], _m("watch: suffixes of files still being written")] = _d(
+        [".tmp", ".part", ".partial", ".crdownload", ".lock", "~"])
+    stall_s: Annotated[float, _m("a live source without a frame (virtual: without a surface) this long is stalled",
+                                 gt=0.0, le=600.0)] = 3.0
+    retry_min_s: Annotated[float, _m("first wait before reopening a failed source", gt=0.0)] = 0.5
+    retry_max_s: Annotated[float, _m("longest wait between reopen attempts (doubling back-off)", gt=0.0)] = 10.0
+    realsense_config: Annotated[str, _m("realsense: RealSenseSensor JSON config file; empty = sensor default")] = ""
 
     def __post_init__(self) -> None:
+        if len(self.crop_polygon_m) and len(self.crop_polygon_m) < 3:
+            raise ValueError("`crop_polygon_m` needs at least 3 corners (or none)")
+        if self.retry_min_s > self.retry_max_s:
+            raise ValueError("`retry_min_s` must not exceed `retry_max_s`")
         t = np.asarray(self.extrinsic, dtype=float)
         if not np.isfinite(t).all():
             raise ValueError("`extrinsic` holds a non-finite value")
