@@ -79,8 +79,9 @@ class SensorCalibration(Section):
 class PidGains(Section):
     """PID gains of one pressure loop (output is motor duty in [-1, 1])."""
 
-    kp: Annotated[float, _m("proportional gain, duty per kPa", ge=0.0)] = 0.08
-    ki: Annotated[float, _m("integral gain, duty per kPa·s", ge=0.0)] = 0.02
+    # tuned on the emulator (tests/bridge/test_closed_loop.py): <= 3 % overshoot, settles in < 2.5 s
+    kp: Annotated[float, _m("proportional gain, duty per kPa", ge=0.0)] = 0.5
+    ki: Annotated[float, _m("integral gain, duty per kPa·s", ge=0.0)] = 0.1
     kd: Annotated[float, _m("derivative gain on measurement, duty per kPa/s", ge=0.0)] = 0.0
 
 
