@@ -117,8 +117,8 @@ def main(argv: list[str] | None = None) -> int:
     import os
 
     print(f"machine: nproc={os.cpu_count()}, CPU {cpu}; numpy baseline {base_s * 1e3:.1f} ms\n")
-    print("| nodes | samples | from rest median / p90 s | warm median / p90 s | rest / warm iters (mean, max) | failures rest / warm | rest/baseline | warm/baseline |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| nodes | samples | from rest median / p90 s | warm median / p90 s | rest / warm iters (mean, max) | failures rest / warm | rest/baseline | warm/baseline | projected / steepest steps, load-stepped solves |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     models = {}
     for n in args.nodes:
         m = build_mannequin(patch=PatchSpec(n_nodes=n))
@@ -132,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
         print(
             f"| {len(m.rest_nodes_m)} | {samples} | {a['median_s']:.3f} / {a['p90_s']:.3f} | {w['median_s']:.3f} / {w['p90_s']:.3f} "
             f"| {a['iters_mean']:.1f}, {a['iters_max']} / {w['iters_mean']:.1f}, {w['iters_max']} | {a['failures']} / {w['failures']} "
-            f"| {a['median_s'] / base_s:.0f}x | {w['median_s'] / base_s:.0f}x |",
+            f"| {a['median_s'] / base_s:.0f}x | {w['median_s'] / base_s:.0f}x "
+            f"| {model.stats['projected_steps']} / {model.stats['steepest_steps']}, {model.stats['load_stepped_solves']} |",
             flush=True,
         )
 

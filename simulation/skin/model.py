@@ -8,13 +8,14 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.linalg import splu
 
+from shared.errors import MannequinError
 from simulation.mannequin import Mannequin
 from simulation.skin.ogden import dof_map, ogden_membrane, principal_stretches, project_psd, reference_frames
 from simulation.skin.params import SkinParams
 from simulation.skin.pressure import covering_pressures, prism_volumes, ramp
 
 
-class SkinSolveError(RuntimeError):
+class SkinSolveError(MannequinError, RuntimeError):
     """The equilibrium solve did not converge; no state is returned."""
 
 
@@ -86,6 +87,8 @@ class SkinModel:
             self._rest_force = self.energy(rest, np.zeros(len(tris)), 1)[1]
         self._last_x: np.ndarray | None = None
         self._last_p: np.ndarray | None = None
+        # How often the fallbacks were needed (exact tangent not a descent direction, etc.).
+        self.stats = {"newton_steps": 0, "projected_steps": 0, "steepest_steps": 0, "load_stepped_solves": 0}
 
     # ----- geometry accessors -----------------------------------------------------------------
     @property
@@ -201,6 +204,7 @@ class SkinModel:
             return self._newton(x0, p_tri)
         except SkinSolveError:
             pass
+        self.stats["load_stepped_solves"] += 1
         p_start = self._equilibrium_load_guess(x0, p_tri)
         x, total, s, ds = x0, 0, 0.0, 0.25
         res = np.inf
@@ -242,9 +246,11 @@ class SkinModel:
                     continue
                 if np.all(np.isfinite(cand)) and float(cand @ g) < -1e-12 * np.linalg.norm(cand) * np.linalg.norm(g):
                     d = cand
+                    self.stats["projected_steps" if projected else "newton_steps"] += 1
                     break
             if d is None:
                 d = -g / fscale * 1e-3  # steepest descent as a last resort
+                self.stats["steepest_steps"] += 1
             dn = d.reshape(-1, 3)
             step_len = float(np.max(np.linalg.norm(dn, axis=1)))
             scale = min(1.0, max_step_m / step_len) if step_len > 0 else 1.0
