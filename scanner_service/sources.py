@@ -1,0 +1,366 @@
+"""Scanner sources behind one small interface: ``open()``, ``frames(stop)``, ``close()``, ``description()``.
+
+``frames`` yields :class:`RawFrame` (scanner-frame points) at the source's own pace and raises
+:class:`SourceError` when the source fails or stalls; the service then reports it and reopens the
+source with back-off. A bad item that does not stop the source (a corrupt file) goes to ``on_error``
+and is skipped. Sources never touch Zenoh: the virtual source reads the newest surface through a
+callable the service feeds from its ``sim/surface`` subscription.
+"""
+
+from __future__ import annotations
+
+import os
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterator, Protocol
+
+import numpy as np
+
+from shared.config import RigConfig
+from shared.errors import GeometryError, MannequinError
+from shared.geometry import load_point_cloud
+
+SCAN_SUFFIXES = {".ply", ".pcd", ".obj"}
+
+ErrorSink = Callable[[str, str], None]  # (code, message)
+
+
+class SourceError(MannequinError):
+    """A source that failed or stalled; the service reopens it after a back-off."""
+
+
+class SourceFinished(MannequinError):
+    """A source that has nothing more to give (a replay played once)."""
+
+
+@dataclass
+class RawFrame:
+    """One scan as the scanner delivered it: points (N, 3) float64 in the scanner frame.
+
+    ``stamp_ns`` is the capture time: when the scanned shape held (virtual: the surface's stamp;
+    replay: playback time; watch: the file's modification time).
+    """
+
+    points: np.ndarray
+    stamp_ns: int
+    label: str = ""  # file name, surface seq, ...
+
+
+class Source(Protocol):
+    name: str
+
+    def open(self) -> None: ...
+
+    def frames(self, stop: threading.Event) -> Iterator[RawFrame]: ...
+
+    def close(self) -> None: ...
+
+    def description(self) -> str: ...
+
+
+class _Ticker:
+    """Deadlines at a fixed rate; when late by more than a period it skips ticks (and counts them)."""
+
+    def __init__(self, rate_hz: float):
+        self.period_s = 1.0 / rate_hz
+        self.next = time.monotonic()
+        self.skipped = 0
+
+    def wait(self, stop: threading.Event) -> bool:
+        """Sleep until the next tick; False if ``stop`` was set meanwhile."""
+        now = time.monotonic()
+        if now - self.next > self.period_s:
+            missed = int((now - self.next) / self.period_s)
+            self.skipped += missed
+            self.next += missed * self.period_s
+        delay = self.next - now
+        self.next += self.period_s
+        return not stop.wait(delay) if delay > 0 else not stop.is_set()
+
+
+def _load_scan(path: Path) -> np.ndarray:
+    """Points of a scan file in metres; GeometryError names the file on anything unreadable."""
+    try:
+        pts, _ = load_point_cloud(path)
+    except GeometryError:
+        raise
+    except Exception as exc:  # Open3D and the OS raise their own types on odd files
+        raise GeometryError(f"{path}: cannot read scan: {exc}") from None
+    return pts
+
+
+# ----------------------------------------------------------------------------------------------------
+
+class VirtualSource:
+    """Ray-casts the newest simulated surface at ``rate_hz`` with :class:`VirtualScanner`.
+
+    ``latest_surface()`` returns the newest ``SimSurface`` (or None); a surface older than ``stall_s``
+    or none at all is a stall (raised as SourceError, so the service reports and retries).
+    """
+
+    name = "virtual"
+
+    def __init__(self, rig: RigConfig, latest_surface: Callable[[], object | None], on_error: ErrorSink):
+        from simulation.virtual_scanner import VirtualScanner
+
+        self.cfg = rig.scanner
+        self.latest_surface = latest_surface
+        self.on_error = on_error
+        self.scanner = VirtualScanner(self.cfg)
+        self.ticker = _Ticker(self.cfg.rate_hz)
+        self._mesh_seq = None
+        self._mesh = None
+
+    def open(self) -> None:
+        self.ticker = _Ticker(self.cfg.rate_hz)
+
+    def frames(self, stop: threading.Event) -> Iterator[RawFrame]:
+        last_new = time.monotonic()
+        while self.ticker.wait(stop):
+            surface = self.latest_surface()
+            if surface is not None and surface.seq != self._mesh_seq:
+                self._mesh_seq = surface.seq
+                self._mesh = (surface.mesh.vertices.to_numpy(), surface.mesh.triangles.to_numpy(), surface.stamp_ns)
+                last_new = time.monotonic()
+            if self._mesh is None or time.monotonic() - last_new > self.cfg.stall_s:
+                what = "no surface" if self._mesh is None else "no new surface"
+                raise SourceError(f"virtual: {what} on sim/surface for {self.cfg.stall_s:g} s "
+                                  f"(is `mannequin sim` running?)")
+            v, t, stamp_ns = self._mesh
+            yield RawFrame(self.scanner.scan(v, t), stamp_ns, f"surface {self._mesh_seq}")
+
+    def close(self) -> None:
+        pass
+
+    def description(self) -> str:
+        n = self.cfg.virtual
+        return (f"virtual scanner {n.width_px}x{n.height_px} px, fov {n.fov_deg:g} deg, "
+                f"noise {n.depth_noise_mm:g} mm, on sim/surface at {self.cfg.rate_hz:g} Hz")
+
+
+class ReplaySource:
+    """Plays scan files (PLY/PCD/OBJ) back at ``rate_hz``, looped or once; corrupt files are skipped."""
+
+    name = "replay"
+
+    def __init__(self, rig: RigConfig, on_error: ErrorSink):
+        self.cfg = rig.scanner
+        self.rig = rig
+        self.on_error = on_error
+        self.files: list[Path] = []
+
+    def _list(self) -> list[Path]:
+        if self.cfg.replay_files:
+            return [self.rig.resolve(f) for f in self.cfg.replay_files]
+        if not self.cfg.replay_path:
+            raise SourceError("replay: set [scanner].replay_path (a folder or file) or replay_files")
+        p = self.rig.resolve(self.cfg.replay_path)
+        if p.is_dir():
+            return sorted(f for f in p.iterdir() if f.suffix.lower() in SCAN_SUFFIXES and f.is_file())
+        if p.is_file():
+            return [p]
+        raise SourceError(f"replay: {p} is neither a folder nor a file")
+
+    def open(self) -> None:
+        self.files = self._list()
+        if not self.files:
+            raise SourceError(f"replay: no PLY/PCD/OBJ files in {self.cfg.replay_path}")
+
+    def frames(self, stop: threading.Event) -> Iterator[RawFrame]:
+        ticker = _Ticker(self.cfg.rate_hz)
+        bad: set[Path] = set()
+        while True:
+            good = 0
+            for f in self.files:
+                if f in bad:
+                    continue
+                try:
+                    pts = _load_scan(f)
+                except GeometryError as exc:
+                    bad.add(f)  # reported once, then left out of the loop
+                    self.on_error("corrupt_file", f"replay: skipped {f.name}: {exc}")
+                    continue
+                good += 1
+                if not ticker.wait(stop):
+                    return
+                yield RawFrame(pts, time.time_ns(), f.name)
+            if good == 0:
+                raise SourceError(f"replay: none of the {len(self.files)} files is readable")
+            if not self.cfg.replay_loop:
+                raise SourceFinished(f"replay: played {good} files once")
+
+    def close(self) -> None:
+        pass
+
+    def description(self) -> str:
+        where = f"{len(self.cfg.replay_files)} files" if self.cfg.replay_files else self.cfg.replay_path
+        return f"replay of {where} at {self.cfg.rate_hz:g} Hz, {'looped' if self.cfg.replay_loop else 'once'}"
+
+
+class WatchSource:
+    """Turns each new, complete scan file in ``watch_dir`` into a frame (vendor software exports there).
+
+    A file counts as complete once its size and mtime have held for ``watch_settle_s`` and its name
+    has none of ``watch_ignore_suffixes``; files present at start are taken as old and not replayed.
+    """
+
+    name = "watch"
+
+    def __init__(self, rig: RigConfig, on_error: ErrorSink, poll_s: float = 0.05):
+        self.cfg = rig.scanner
+        self.rig = rig
+        self.on_error = on_error
+        self.poll_s = poll_s
+        self.dir = rig.resolve(self.cfg.watch_dir) if self.cfg.watch_dir else None
+        self._done: set[str] = set()
+        self._started = False
+
+    def open(self) -> None:
+        if self.dir is None:
+            raise SourceError("watch: set [scanner].watch_dir")
+        if not self.dir.is_dir():
+            raise SourceError(f"watch: {self.dir} is not a folder")
+        if not self._started:  # on a reopen after a fault, keep what was already seen
+            self._done = {e.name for e in os.scandir(self.dir)}
+            self._started = True
+
+    def _candidates(self) -> dict[str, tuple[int, int]]:
+        ignore = tuple(s.lower() for s in self.cfg.watch_ignore_suffixes)
+        out = {}
+        try:
+            entries = list(os.scandir(self.dir))
+        except OSError as exc:
+            raise SourceError(f"watch: cannot list {self.dir}: {exc.strerror or exc}") from None
+        for e in entries:
+            name = e.name
+            low = name.lower()
+            if name in self._done or name.startswith(".") or low.endswith(ignore) \
+                    or Path(low).suffix not in SCAN_SUFFIXES:
+                continue
+            try:
+                st = e.stat()
+            except FileNotFoundError:  # renamed away between listing and stat
+                continue
+            if e.is_file():
+                out[name] = (st.st_size, st.st_mtime_ns)
+        return out
+
+    def frames(self, stop: threading.Event) -> Iterator[RawFrame]:
+        pending: dict[str, tuple[tuple[int, int], float]] = {}  # name -> (size, mtime), since (monotonic)
+        while not stop.wait(self.poll_s):
+            now = time.monotonic()
+            seen = self._candidates()
+            for name in list(pending):
+                if name not in seen:
+                    del pending[name]
+            ready = []
+            for name, sig in seen.items():
+                old = pending.get(name)
+                if old is None or old[0] != sig:
+                    pending[name] = (sig, now)
+                elif sig[0] > 0 and now - old[1] >= self.cfg.watch_settle_s:
+                    ready.append((sig[1], name))
+            for mtime_ns, name in sorted(ready):
+                del pending[name]
+                self._done.add(name)
+                try:
+                    pts = _load_scan(self.dir / name)
+                except GeometryError as exc:
+                    self.on_error("corrupt_file", f"watch: skipped {name}: {exc}")
+                    continue
+                yield RawFrame(pts, mtime_ns, name)
+
+    def close(self) -> None:
+        pass
+
+    def description(self) -> str:
+        return f"watching {self.dir} (complete after {self.cfg.watch_settle_s:g} s unchanged)"
+
+
+class RealSenseSource:
+    """Intel RealSense through Open3D's ``t.io.RealSenseSensor`` (UNTESTED here: no camera, no librealsense).
+
+    Follows Open3D's documented API: ``init_sensor(config, 0)``, ``start_capture()``,
+    ``capture_frame(wait=True, align_depth_to_color=True)`` → an RGBD image whose depth becomes points
+    with ``PointCloud.create_from_depth_image`` and the sensor's intrinsics. Points are in the camera
+    frame (x right, y down, z forward), i.e. our scanner frame.
+    """
+
+    name = "realsense"
+
+    def __init__(self, rig: RigConfig, on_error: ErrorSink):
+        self.cfg = rig.scanner
+        self.rig = rig
+        self.on_error = on_error
+        self.sensor = None
+        self.intrinsic = None
+        self.depth_scale = 1000.0
+
+    def open(self) -> None:
+        try:
+            import open3d as o3d
+
+            Sensor = o3d.t.io.RealSenseSensor
+        except (ImportError, AttributeError):
+            raise SourceError("realsense: this Open3D build has no RealSense support "
+                              "(open3d.t.io.RealSenseSensor is missing); install a build with librealsense") from None
+        if not Sensor.list_devices():
+            raise SourceError("realsense: no RealSense device found")
+        config = o3d.t.io.RealSenseSensorConfig()
+        if self.cfg.realsense_config:
+            import json
+
+            path = self.rig.resolve(self.cfg.realsense_config)
+            try:
+                config = o3d.t.io.RealSenseSensorConfig(json.loads(path.read_text()))
+            except (OSError, ValueError) as exc:
+                raise SourceError(f"realsense: cannot use {path}: {exc}") from None
+        self.sensor = Sensor()
+        self.sensor.init_sensor(config, 0, "")
+        meta = self.sensor.get_metadata()
+        self.intrinsic = o3d.core.Tensor(np.asarray(meta.intrinsics.intrinsic_matrix, dtype=np.float64))
+        self.depth_scale = float(meta.depth_scale)
+        self.sensor.start_capture(False)
+
+    def frames(self, stop: threading.Event) -> Iterator[RawFrame]:
+        import open3d as o3d
+
+        ticker = _Ticker(self.cfg.rate_hz)
+        while ticker.wait(stop):
+            try:
+                rgbd = self.sensor.capture_frame(True, True)
+            except Exception as exc:
+                raise SourceError(f"realsense: capture failed: {exc}") from None
+            stamp = time.time_ns()
+            cloud = o3d.t.geometry.PointCloud.create_from_depth_image(
+                rgbd.depth, self.intrinsic, depth_scale=self.depth_scale, depth_max=3.0)
+            yield RawFrame(cloud.point.positions.numpy().astype(np.float64), stamp, "realsense")
+
+    def close(self) -> None:
+        if self.sensor is not None:
+            try:
+                self.sensor.stop_capture()
+            except Exception:  # already stopped or unplugged: nothing to release
+                pass
+            self.sensor = None
+
+    def description(self) -> str:
+        return f"Intel RealSense at {self.cfg.rate_hz:g} Hz (untested)"
+
+
+def make_source(rig: RigConfig, on_error: ErrorSink, latest_surface: Callable[[], object | None] | None = None) -> Source:
+    """The source named by ``[scanner].source``."""
+    kind = rig.scanner.source
+    if kind == "virtual":
+        if latest_surface is None:
+            raise ValueError("the virtual source needs latest_surface (the service's sim/surface feed)")
+        return VirtualSource(rig, latest_surface, on_error)
+    if kind == "replay":
+        return ReplaySource(rig, on_error)
+    if kind == "watch":
+        return WatchSource(rig, on_error)
+    if kind == "realsense":
+        return RealSenseSource(rig, on_error)
+    raise ValueError(f"unknown scanner source {kind!r}")
