@@ -1,0 +1,145 @@
+"""The bridge's Zenoh face: bridge/state and bridge/events out, setpoint/estop/status queries in.
+
+Queries and estop puts arrive on FIFO channels and are served on our own threads (never inside a
+Zenoh callback). Every malformed payload gets one clear error — in the reply and as an Event — is
+counted, and the control loop keeps running.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import zenoh
+
+from shared import messages as m
+from shared.config import RigConfig
+from shared.errors import PayloadError
+from shared.session import ServiceSession
+
+from .bridge import SERVICE, Bridge
+
+
+class BridgeService:
+    """A running Bridge with its Zenoh declarations; ``close()`` stops the motors and the session."""
+
+    def __init__(self, rig: RigConfig, session: ServiceSession, bridge: Bridge | None = None):
+        self.rig = rig
+        self.ss = session
+        keys = session.keys
+        z = session.session
+        self._state_pub = session.track(z.declare_publisher(keys.bridge_state,
+                                                            congestion_control=zenoh.CongestionControl.DROP))
+        self._event_pub = session.track(z.declare_publisher(keys.bridge_events,
+                                                            congestion_control=zenoh.CongestionControl.BLOCK))
+        self._events_lock = threading.Lock()
+        self.bridge = bridge or Bridge(rig)
+        self.bridge.on_state = self._publish_state
+        self.bridge.on_event = self._publish_event
+        self._threads: list[threading.Thread] = []
+        handlers = [
+            (keys.bridge_setpoint, self._on_setpoint),
+            (keys.bridge_estop, self._on_estop_query),
+            (keys.bridge_status, self._on_status),
+        ]
+        self._queryables = [session.track(z.declare_queryable(k, zenoh.handlers.FifoChannel(64)))
+                            for k, _ in handlers]
+        self._estop_sub = session.track(z.declare_subscriber(keys.bridge_estop, zenoh.handlers.FifoChannel(64)))
+        for q, (_, fn) in zip(self._queryables, handlers):
+            self._spawn(self._serve_queries, q, fn)
+        self._spawn(self._serve_estop_puts)
+
+    def _spawn(self, target, *args) -> None:
+        t = threading.Thread(target=target, args=args, daemon=True, name=f"bridge-{target.__name__}")
+        t.start()
+        self._threads.append(t)
+
+    def start(self) -> "BridgeService":
+        self.bridge.start()
+        return self
+
+    def close(self) -> None:
+        self.bridge.stop()
+        self.ss.close()  # undeclares the queryables: their channels end and the threads return
+        for t in self._threads:
+            t.join(2)
+
+    # -- out ----------------------------------------------------------------------------------------
+    def _publish_state(self, state: m.BridgeState) -> None:
+        try:
+            self._state_pub.put(m.encode(state))
+        except Exception:  # session closing under the loop: the next tick is the last anyway
+            pass
+
+    def _publish_event(self, event: m.Event) -> None:
+        try:
+            with self._events_lock:
+                self._event_pub.put(m.encode(event))
+        except Exception:
+            pass
+
+    # -- in -----------------------------------------------------------------------------------------
+    def _serve_queries(self, queryable, fn) -> None:
+        try:
+            for query in queryable:
+                with query:  # leaving the block finalises the query: the querier stops waiting
+                    try:
+                        reply = fn(query)
+                    except Exception as exc:  # a bug in one request must not take the service down
+                        reply = None
+                        try:
+                            query.reply_err(f"internal error: {exc!r}".encode())
+                        except Exception:
+                            pass
+                    if reply is not None:
+                        try:
+                            query.reply(query.key_expr, m.encode(reply))
+                        except Exception:
+                            pass
+        except Exception:  # channel closed while shutting down
+            return
+
+    def _payload(self, query) -> bytes:
+        return b"" if query.payload is None else query.payload.to_bytes()
+
+    def _on_setpoint(self, query) -> m.SetpointReply:
+        try:
+            req = m.decode(self._payload(query), m.SetpointRequest)
+        except PayloadError as exc:
+            self.bridge.count_bad_payload("bridge/setpoint", str(exc))
+            return m.SetpointReply(accepted=False, reason=str(exc))
+        ok, reason, sp = self.bridge.request_setpoint(req.pressure_kpa)
+        if not ok:
+            self._publish_event(m.Event(stamp_ns=time.time_ns(), service=SERVICE, kind="rejected",
+                                        code="setpoint_rejected", message=f"from {req.source or '?'}: {reason}",
+                                        severity="warning"))
+        return m.SetpointReply(accepted=ok, reason=reason, request_id=req.request_id, setpoint_kpa=sp)
+
+    def _estop(self, payload: bytes, where: str) -> m.EstopReply:
+        try:
+            req = m.decode(payload, m.EstopRequest) if payload else m.EstopRequest()
+        except PayloadError as exc:
+            self.bridge.count_bad_payload(where, str(exc))
+            return m.EstopReply(engaged=self.bridge.supervisor.estop, ok=False, reason=str(exc))
+        ok, engaged, reason = self.bridge.request_estop(req.action, req.source, req.reason)
+        return m.EstopReply(engaged=engaged, ok=ok, reason=reason)
+
+    def _on_estop_query(self, query) -> m.EstopReply:
+        return self._estop(self._payload(query), "bridge/estop query")
+
+    def _serve_estop_puts(self) -> None:
+        try:
+            for sample in self._estop_sub:
+                self._estop(sample.payload.to_bytes(), "bridge/estop put")
+        except Exception:
+            return
+
+    def _on_status(self, query) -> m.ServiceStatus:
+        info = self.bridge.status()
+        info["rig_file_chambers"] = [{"name": c.name, "channel": c.channel, "min_kpa": c.min_kpa,
+                                      "max_kpa": c.max_kpa, "hard_max_kpa": c.hard_max_kpa}
+                                     for c in self.rig.chambers]
+        info["safety"] = {"firmware_watchdog_ms": self.rig.safety.firmware_watchdog_ms,
+                          "stale_report_ticks": self.rig.safety.stale_report_ticks,
+                          "crc_storm_per_s": self.rig.safety.crc_storm_per_s}
+        return m.ServiceStatus(service=SERVICE, rig=self.rig.name, stamp_ns=time.time_ns(), info=info)
