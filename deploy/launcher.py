@@ -272,9 +272,9 @@ class Stack:
                 if st.popen is not None:
                     st.last_exit = st.popen.returncode
                 st.pid = None
+        self._close_sessions()  # undeclaring the liveliness subscriber ends its thread
         for t in self._threads:
             t.join(5)
-        self._close_sessions()
 
     def __enter__(self) -> "Stack":
         return self.start()

@@ -1,0 +1,92 @@
+"""A process playing one role on a lab network, for the access-control, TLS and namespace tests.
+
+``listen``: the bridge's Zenoh face in miniature: a subscriber and a queryable on ``bridge/setpoint``
+that print who sent what. ``command``: put a setpoint, then query it, and print what came back.
+The Zenoh config is one of deploy/zenoh/*.json5 with ``--set KEY=JSON5`` overrides (endpoints, users,
+certificate paths), the way a lab machine would use it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+
+import zenoh
+
+from shared import messages
+from shared.keys import Keys
+from shared.session import ServiceSession, make_zenoh_config, services_present
+
+
+def _config(args) -> zenoh.Config:
+    conf = make_zenoh_config(config_file=args.config, connect=args.connect)
+    for item in args.set or []:
+        key, _, value = item.partition("=")
+        conf.insert_json5(key, value)
+    return conf
+
+
+def listen(args, keys: Keys) -> int:
+    stop = threading.Event()
+    for sig in (signal.SIGTERM, signal.SIGINT):
+        signal.signal(sig, lambda *_: stop.set())
+    with ServiceSession(args.role, keys, _config(args)) as s:
+        sub = s.track(s.session.declare_subscriber(keys.bridge_setpoint))
+        qbl = s.track(s.session.declare_queryable(keys.bridge_setpoint))
+
+        def puts():
+            for sample in sub:
+                req = messages.decode(sample.payload.to_bytes(), messages.SetpointRequest)
+                print(f"put from={req.source} kpa={req.pressure_kpa}", flush=True)
+
+        def queries():
+            for query in qbl:
+                with query:
+                    req = messages.decode(query.payload.to_bytes(), messages.SetpointRequest)
+                    print(f"query from={req.source} key={query.key_expr}", flush=True)
+                    reply = messages.SetpointReply(accepted=True, request_id=req.request_id)
+                    query.reply(keys.bridge_setpoint, messages.encode(reply))
+
+        for target in (puts, queries):
+            threading.Thread(target=target, daemon=True).start()
+        print(f"mannequin {args.role}: ready", flush=True)
+        stop.wait()
+    return 0
+
+
+def command(args, keys: Keys) -> int:
+    try:
+        s = ServiceSession(args.role, keys, _config(args))
+    except Exception as exc:
+        print(f"connect failed: {exc}", flush=True)
+        return 2
+    with s:
+        print("connected", flush=True)
+        print(f"present={','.join(services_present(s.session, keys, 2.0))}", flush=True)
+        req = messages.SetpointRequest(pressure_kpa=[1.0, 2.0], source=args.role, request_id="r1")
+        s.session.put(keys.bridge_setpoint, messages.encode(req))
+        # a query travels the same link after the put: once it is answered (or refused), the router
+        # has already routed (or dropped) the put
+        for selector in (keys.bridge_setpoint, keys.all):
+            replies = [r for r in s.session.get(selector, payload=messages.encode(req), timeout=3.0) if r.ok]
+            print(f"query {selector.rsplit('/', 1)[-1]} replies={len(replies)}", flush=True)
+    return 0
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(prog="role")
+    p.add_argument("action", choices=["listen", "command"])
+    p.add_argument("role")
+    p.add_argument("--config", required=True)
+    p.add_argument("--connect", action="append")
+    p.add_argument("--set", action="append", metavar="KEY=JSON5")
+    p.add_argument("--rig-name", default="sim")
+    args = p.parse_args(argv)
+    keys = Keys(args.rig_name)
+    return listen(args, keys) if args.action == "listen" else command(args, keys)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
