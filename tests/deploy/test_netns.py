@@ -1,0 +1,123 @@
+"""Several lab machines, each a Linux network namespace on one virtual switch (a bridge in its own namespace).
+
+Router in ``r`` (10.213.0.1), the bridge role in ``a``, the optimizer in ``b``, the monitor in ``c``. The
+namespaces exist only for the test and are removed afterwards, also when it fails. Needs root and
+iproute2 (``ip``); skipped with the reason otherwise.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+
+import pytest
+
+from tests.deploy import lab
+
+pytestmark = pytest.mark.netns
+
+SUBNET = "10.213.0"
+HOSTS = {"r": 1, "a": 2, "b": 3, "c": 4}
+PLACES = {"router": "r", "bridge": "a", "optimizer": "b", "monitor": "c"}
+
+
+def _ip(*args: str, check: bool = True) -> subprocess.CompletedProcess:
+    return subprocess.run(["ip", *args], capture_output=True, text=True, check=check)
+
+
+def _skip_reason() -> str | None:
+    if shutil.which("ip") is None:
+        return "iproute2 (`ip`) is missing: apt-get install iproute2"
+    if os.geteuid() != 0:
+        return "network namespaces need root"
+    return None
+
+
+class Lab:
+    """Namespaces ``<prefix>-sw`` (the switch) and one per host, veth pairs, addresses."""
+
+    def __init__(self, prefix: str):
+        self.prefix = prefix
+        self.ns = {h: f"{prefix}-{h}" for h in HOSTS}
+        self.switch = f"{prefix}-sw"
+
+    def up(self) -> None:
+        sw = self.switch
+        _ip("netns", "add", sw)
+        _ip("-n", sw, "link", "add", "br0", "type", "bridge")
+        _ip("-n", sw, "link", "set", "br0", "up")
+        for host, n in HOSTS.items():
+            ns = self.ns[host]
+            _ip("netns", "add", ns)
+            _ip("-n", ns, "link", "set", "lo", "up")
+            _ip("-n", sw, "link", "add", f"p-{host}", "type", "veth", "peer", "name", "eth0", "netns", ns)
+            _ip("-n", sw, "link", "set", f"p-{host}", "master", "br0", "up")
+            _ip("-n", ns, "addr", "add", f"{SUBNET}.{n}/24", "dev", "eth0")
+            _ip("-n", ns, "link", "set", "eth0", "up")
+
+    def down(self) -> None:
+        for ns in [*self.ns.values(), self.switch]:
+            _ip("netns", "del", ns, check=False)  # removes its veth ends too
+
+    def where(self, name: str) -> list[str]:
+        return ["ip", "netns", "exec", self.ns[PLACES[name]]]
+
+
+def _remove_stale() -> None:
+    """Namespaces left by a test run whose process died (SIGKILL skips finalizers)."""
+    listing = _ip("netns", "list", check=False).stdout.split()
+    for name in listing:
+        if name.startswith("mqt") and "-" in name:
+            pid = name[3:].split("-", 1)[0]
+            if pid.isdigit() and not os.path.exists(f"/proc/{pid}"):
+                _ip("netns", "del", name, check=False)
+
+
+@pytest.fixture(scope="module")
+def netlab():
+    reason = _skip_reason()
+    if reason:
+        pytest.skip(reason)
+    _remove_stale()
+    net = Lab(f"mqt{os.getpid()}")
+    try:
+        net.up()
+    except subprocess.CalledProcessError as exc:
+        net.down()
+        pytest.skip(f"cannot create network namespaces here: {' '.join(exc.cmd)}: {exc.stderr.strip()}")
+    try:
+        ping = subprocess.run([*net.where("monitor"), "ping", "-c", "1", "-W", "2", f"{SUBNET}.1"],
+                              capture_output=True, text=True)
+        if shutil.which("ping") and ping.returncode != 0:
+            pytest.fail(f"namespaces set up but c cannot reach r: {ping.stdout}{ping.stderr}")
+        yield net
+    finally:
+        net.down()
+        assert not any(n.startswith(net.prefix) for n in _ip("netns", "list", check=False).stdout.split())
+
+
+ROUTER = f"{SUBNET}.1"
+
+
+def test_acl_across_namespaces(netlab, tmp_path):
+    ep = f"tcp/{ROUTER}:7447"
+    out = lab.acl_scenario(netlab.where, tmp_path, ep, ep)
+    assert "put from=optimizer" in out["bridge"]  # b → r → a
+    assert "from=monitor" not in out["bridge"], out["bridge"]
+    assert "query setpoint replies=0" in out["monitor"] and "query ** replies=0" in out["monitor"]
+    assert "present=bridge,monitor" in out["monitor"]  # c sees a's presence through r
+
+
+def test_messages_cross_without_acl(netlab, tmp_path):
+    ep = f"tcp/{ROUTER}:7447"
+    out = lab.acl_scenario(netlab.where, tmp_path, ep, ep, acl=False)
+    assert "put from=monitor" in out["bridge"] and "put from=optimizer" in out["bridge"]
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is missing (Debian package openssl)")
+def test_tls_across_namespaces(netlab, tmp_path):
+    ep = f"tls/{ROUTER}:7448"
+    out = lab.tls_scenario(netlab.where, tmp_path, ep, ep)
+    assert out["stranger_rc"] == 2 and "connect failed" in out["stranger"], out["stranger"]
+    assert "connected" in out["trusted"] and "put from=optimizer" in out["bridge"]
