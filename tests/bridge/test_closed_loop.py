@@ -1,0 +1,205 @@
+"""Bridge + emulator through a real pty, in one process: step response, tracking, limits and every fault path.
+
+Bounds for the default gains (kp 0.5, ki 0.1 duty/kPa): the emulator's syringe raises a chamber by about
+13 kPa/s at full duty, so 0 → 15 kPa takes ~1.2 s at saturation and the P loop then closes with a
+time constant near 0.15 s. Tuning runs gave <= 2.1 % overshoot and <= 2 s settling (to within
+max(0.3 kPa, 2 %)); the bounds below (5 %, 3 s in simulated time) leave room for scheduling jitter on
+shared cores, and still fail for the old gains (kp 0.08: 11-15 % overshoot, not settled in 5 s).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import serial
+
+from firmware_bridge import protocol as p
+from tests.support import wait_until
+
+
+def _record_truth(emu, until, what, timeout_s):
+    """Sample (sim time, true pressures) until ``until()`` holds."""
+    samples = []
+
+    def probe():
+        samples.append((emu.sim_time_s, emu.true_pressures_kpa()))
+        return until()
+
+    wait_until(probe, timeout_s, what, poll_s=0.005)
+    return samples
+
+
+def _step_metrics(samples, t0, sp):
+    t = np.array([s for s, _ in samples]) - t0
+    y = np.array([x for _, x in samples])
+    keep = t >= 0
+    t, y = t[keep], y[keep]
+    step = sp - y[0]
+    beyond = np.max(np.sign(step) * (y - sp), axis=0)  # past the setpoint, in the step's direction
+    overshoot = np.maximum(beyond, 0) / np.maximum(np.abs(step), 1e-9) * 100
+    band = np.maximum(0.3, 0.02 * sp)
+    settle = []
+    for c in range(len(sp)):
+        out = np.flatnonzero(np.abs(y[:, c] - sp[c]) > band[c])
+        settle.append(float(t[out[-1] + 1]) if len(out) and out[-1] + 1 < len(t) else (np.inf if len(out) else 0.0))
+    return overshoot, np.array(settle)
+
+
+def _step(emu, bridge, rec, sp, timeout_s):
+    ok, why, _ = bridge.request_setpoint(sp)
+    assert ok, why
+    t0 = emu.sim_time_s
+    samples = _record_truth(emu, lambda: rec.states and rec.states[-1].settled
+                            and rec.states[-1].setpoint_kpa == list(sp), f"settled at {sp}", timeout_s)
+    # keep sampling a little after "settled" so late overshoot would show
+    t_end = emu.sim_time_s + 0.5
+    samples += _record_truth(emu, lambda: emu.sim_time_s >= t_end, "half a second more", timeout_s)
+    return _step_metrics(samples, t0, np.asarray(sp, float))
+
+
+def test_step_response_of_every_chamber_at_real_time(rig_factory, stack):
+    emu, bridge, rec = stack(rig_factory())
+    sp = [15.0, 15.0, 15.0, 15.0]
+    overshoot, settle = _step(emu, bridge, rec, sp, 15)
+    print(f"real time 0→15 kPa: overshoot % {np.round(overshoot, 2)}, settling s {np.round(settle, 2)}")
+    assert np.all(overshoot <= 5.0), overshoot
+    assert np.all(settle <= 3.0), settle
+    np.testing.assert_allclose(emu.true_pressures_kpa(), sp, atol=0.3)
+
+
+def test_tracking_a_setpoint_sequence_at_3x_and_100_hz(rig_factory, stack):
+    emu, bridge, rec = stack(rig_factory(rate_hz=100.0 / 3, time_scale=3.0))
+    for sp in ([15.0, 10.0, 5.0, 20.0], [5.0, 18.0, 12.0, 8.0], [0.0, 0.0, 0.0, 0.0]):
+        overshoot, settle = _step(emu, bridge, rec, sp, 20)
+        print(f"3x {sp}: overshoot % {np.round(overshoot, 2)}, settling s {np.round(settle, 2)}")
+        assert np.all(settle <= 3.0), (sp, settle)
+        assert np.all(overshoot <= 5.0), (sp, overshoot)
+        assert np.all(np.maximum(emu.true_pressures_kpa() - sp, 0) <= 0.3 + 0.05 * np.asarray(sp))
+    assert bridge.counters["overruns"] <= bridge.counters["ticks"] * 0.05
+
+
+def test_out_of_range_setpoint_is_rejected_and_nothing_moves(rig_factory, stack):
+    emu, bridge, rec = stack(rig_factory(time_scale=3.0))
+    before = emu.firmware.plant.position.copy()
+    for bad, word in (([1, 1, 1, 20.5], "belly"), ([1, 1, 1], "4 chambers"), ([1, float("nan"), 1, 1], "not finite"),
+                      ([-1, 1, 1, 1], "chest")):
+        ok, why, _ = bridge.request_setpoint(bad)
+        assert not ok and word in why
+    n = len(rec.states)
+    wait_until(lambda: len(rec.states) > n + 10, 5, "ten more ticks")
+    assert bridge.supervisor.mode == "inactive"
+    np.testing.assert_array_equal(emu.firmware.plant.position, before)
+    assert all(s.duty == [0.0] * 4 for s in rec.states[n:])
+
+
+def test_overpressure_stops_the_motors_within_one_tick(rig_factory, stack):
+    emu, bridge, rec = stack(rig_factory())
+    ok, why, _ = bridge.request_setpoint([12.0, 12.0, 12.0, 12.0])
+    assert ok, why
+    wait_until(lambda: rec.states[-1].settled, 10, "settled at 12 kPa")
+    t_inject = emu.sim_time_s
+    emu.inject_overpressure(0, 27.0)
+    wait_until(lambda: bridge.supervisor.mode == "fault", 2, "over-pressure fault")
+    over = [s for s in list(rec.states) if s.measured_kpa[0] > 25.0]
+    first = over[0]  # the very tick that first saw the pressure already vents and stops
+    assert first.mode == "fault" and "overpressure:chest" in first.faults
+    assert first.duty[0] == pytest.approx(-1.0) and first.duty[1:] == [0.0, 0.0, 0.0]
+    wait_until(lambda: emu.firmware.first_nonpositive_after_us is not None, 2, "the firmware got the stop")
+    reaction_s = emu.firmware.first_nonpositive_after_us * 1e-6 - t_inject
+    period = 1 / 30
+    assert reaction_s <= period + 1 / 60 + 0.02, reaction_s  # one tick + one report period + pty latency
+    wait_until(lambda: emu.true_pressures_kpa()[0] < 20.0, 5, "chest vented below its max")
+    ok, why, _ = bridge.request_setpoint([5.0, 5.0, 5.0, 5.0])
+    assert not ok and "fault" in why and "overpressure" in why  # latched until an explicit reset
+    ok, engaged, why = bridge.request_estop("reset", "test")
+    assert ok and not engaged, why
+    wait_until(lambda: bridge.supervisor.mode == "inactive", 2, "reset to inactive")
+    wait_until(lambda: "overpressure:chest" in rec.codes("fault_cleared"), 2, "fault-cleared event")
+
+
+def test_silent_emulator_faults_and_recovers(rig_factory, stack):
+    emu, bridge, rec = stack(rig_factory(time_scale=2.0))
+    assert bridge.request_setpoint([10.0, 10.0, 10.0, 10.0])[0]
+    wait_until(lambda: rec.states[-1].settled, 10, "settled")
+    emu.go_silent()
+    wait_until(lambda: "stale_reports" in bridge.supervisor.faults, 2, "stale-report fault")
+    wait_until(lambda: np.all(emu.duty() == 0), 1, "motors stopped by the bridge")
+    emu.resume()
+    wait_until(lambda: bridge.supervisor.mode == "inactive", 3, "recovered to inactive")
+    wait_until(lambda: "stale_reports" in rec.codes("fault_cleared"), 2, "fault-cleared event")
+    assert bridge.request_setpoint([5.0, 5.0, 5.0, 5.0])[0]
+    wait_until(lambda: rec.states[-1].settled, 10, "settled again after recovery")
+
+
+def test_port_closed_and_reopened_reconnects(rig_factory, stack):
+    emu, bridge, rec = stack(rig_factory(time_scale=2.0))
+    assert bridge.request_setpoint([8.0, 8.0, 8.0, 8.0])[0]
+    wait_until(lambda: rec.states[-1].settled, 10, "settled")
+    emu.close_port()
+    wait_until(lambda: "link_lost" in bridge.supervisor.faults, 2, "link-lost fault")
+    assert not rec.states[-1].link_up and rec.states[-1].mode == "fault"
+    emu.reopen_port()
+    wait_until(lambda: bridge.supervisor.mode == "inactive", 5, "reconnected and configured again")
+    assert bridge.link.reconnects == 1
+    wait_until(lambda: "link_lost" in rec.codes("fault_cleared"), 2, "fault-cleared event")
+
+
+def test_noisy_line_is_counted_and_the_loop_keeps_control(rig_factory, stack):
+    emu, bridge, rec = stack(rig_factory(time_scale=2.0))
+    emu.corrupt_bytes(0.002)
+    assert bridge.request_setpoint([10.0, 10.0, 10.0, 10.0])[0]
+    wait_until(lambda: rec.states[-1].settled, 10, "settled on a noisy line")
+    assert bridge.link.decoder.stats.crc_errors + bridge.link.decoder.stats.other_errors > 0
+    emu.corrupt_bytes(0.5)  # a storm: link unusable
+    wait_until(lambda: {"crc_storm", "stale_reports"} & set(bridge.supervisor.faults), 3, "storm fault")
+    wait_until(lambda: np.all(emu.duty() == 0), 2, "motors stopped")
+    emu.corrupt_bytes(0.0)
+    wait_until(lambda: bridge.supervisor.mode == "inactive", 5, "recovered after the storm")
+
+
+def test_estop_latches_until_reset(rig_factory, stack):
+    emu, bridge, rec = stack(rig_factory(time_scale=2.0))
+    assert bridge.request_setpoint([10.0, 10.0, 10.0, 10.0])[0]
+    wait_until(lambda: emu.true_pressures_kpa().min() > 3.0, 5, "inflating")
+    assert bridge.request_estop("engage", "test", "operator") == (True, True, "")
+    wait_until(lambda: emu.firmware.estop, 2, "firmware latched the stop")
+    assert np.all(emu.duty() == 0)
+    assert not bridge.request_setpoint([5.0, 5.0, 5.0, 5.0])[0]
+    n = len(rec.states)
+    wait_until(lambda: len(rec.states) > n + 10, 5, "ten more ticks")
+    assert all(s.mode == "estop" for s in rec.states[n:])
+    assert bridge.request_estop("reset", "test")[:2] == (True, False)
+    wait_until(lambda: not emu.firmware.estop and bridge.supervisor.mode == "inactive", 2, "reset")
+
+
+def test_firmware_watchdog_fires_when_the_host_stops_commanding(rig_factory):
+    from simulation.emulator import Emulator
+
+    rig = rig_factory()
+    with Emulator(rig) as emu:
+        port = serial.serial_for_url(str(rig.serial.port), timeout=0.05)
+        enc, dec = p.FrameEncoder(), p.FrameDecoder()
+        port.write(enc.encode(p.Config(100, 10_000)) + enc.encode(p.MotorCommand.from_duty([0.5] * 4)))
+        frames = []
+
+        def got_watchdog():
+            frames.extend(x for x in dec.feed(port.read(4096)) if isinstance(x, p.Frame))
+            return any(isinstance(f.message, p.Fault) and f.message.code == p.FAULT_WATCHDOG for f in frames)
+
+        t0 = time.monotonic()
+        wait_until(got_watchdog, 3, "FAULT WATCHDOG from the firmware")
+        assert time.monotonic() - t0 >= 0.09  # not before its period
+        assert np.all(emu.duty() == 0)
+        t_coast = emu.sim_time_s + 0.25  # the motor's 50 ms lag lets it coast briefly after the stop
+        wait_until(lambda: emu.sim_time_s > t_coast, 2, "coasting over")
+        pos = emu.firmware.plant.position.copy()
+        reports = [f.message for f in frames if isinstance(f.message, p.SensorReport)]
+        assert reports[-1].status & p.STATUS_WATCHDOG_TRIPPED
+        t_end = emu.sim_time_s + 0.3
+        wait_until(lambda: emu.sim_time_s > t_end, 2, "0.3 s more")
+        np.testing.assert_allclose(emu.firmware.plant.position, pos, atol=2e-3)  # coasting stopped
+        port.write(enc.encode(p.MotorCommand.from_duty([0.0] * 4)))  # the next command clears it
+        wait_until(lambda: not emu.firmware.watchdog_tripped, 2, "watchdog cleared by a command")
+        port.close()
