@@ -193,14 +193,16 @@ class Bridge:
                 if len(m.channels) > int(self._channels.max()):
                     reports.append(m)
             elif isinstance(m, p.Info):
-                self.info = m
                 if m.n_channels <= int(self._channels.max()):
                     sup.raise_fault("firmware_channels", f"firmware has {m.n_channels} channels, rig "
                                     f"{self.rig.name!r} uses channel {int(self._channels.max())}")
-                elif self._handshake == "hello":
-                    sup.clear_fault("firmware_channels")
-                    self._handshake = "config"
-                    self._last_handshake_send = -1e9
+                    continue
+                sup.clear_fault("firmware_channels")
+                self.info = m
+                if self._handshake == "done":  # unasked INFO: the firmware restarted and lost its CONFIG
+                    sup.link_configured(False)
+                self._handshake = "config"
+                self._last_handshake_send = -1e9
             elif isinstance(m, p.Ack):
                 if m.acked_type == p.Config.TYPE and self._handshake == "config" and m.acked_seq == self._config_seq:
                     if m.status == p.ACK_OK:
@@ -278,7 +280,7 @@ class Bridge:
             self.supervisor.activate()
 
     def _to_channels(self, duty: np.ndarray) -> list[float]:
-        n = self.info.n_channels if self.info is not None else int(self._channels.max()) + 1
+        n = max(self.info.n_channels if self.info is not None else 0, int(self._channels.max()) + 1)
         out = [0.0] * n
         for i, c in enumerate(self._channels):
             out[c] = float(duty[i])

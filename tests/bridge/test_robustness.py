@@ -1,0 +1,98 @@
+"""Any bytes from the line never crash the bridge's tick (hypothesis).
+
+The port is replaced by a stub that hands the decoder's frames to the bridge (a test double for the
+serial port only; the real-pty paths are in test_closed_loop.py).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from hypothesis import given, settings, strategies as st
+
+from firmware_bridge import protocol as p
+from firmware_bridge.bridge import Bridge
+from shared.config import load_rig
+
+
+class StubLink:
+    """Stands in for SerialLink: frames come from bytes we choose, sent messages are kept."""
+
+    def __init__(self):
+        self.decoder = p.FrameDecoder()
+        self.encoder = p.FrameEncoder()
+        self.connected = True
+        self.generation = 1
+        self.reconnects = 0
+        self.last_error = ""
+        self._thread = object()
+        self.sent = []
+        self._frames = []
+
+    def feed(self, data: bytes) -> None:
+        self._frames += [x for x in self.decoder.feed(data) if isinstance(x, p.Frame)]
+
+    def take_frames(self):
+        out, self._frames = self._frames, []
+        return out
+
+    def send(self, msg) -> bool:
+        self.sent.append(msg)
+        return True
+
+    def stats(self):
+        return {"frames": self.decoder.stats.frames}
+
+    def stop(self):
+        pass
+
+
+def _handshaken_bridge():
+    rig = load_rig()
+    link = StubLink()
+    b = Bridge(rig, link)
+    b.tick(0.0)
+    link.feed(p.encode_frame(p.Info(1, 0, 3, 1, 4, 12, 250, 0, 100_000, 10_000), 0))
+    b.tick(1.0)  # takes INFO
+    b.tick(1.5)  # sends CONFIG
+    cfg_seq = b._config_seq
+    link.feed(p.encode_frame(p.Ack(cfg_seq, p.Config.TYPE, p.ACK_OK), 1))
+    b.tick(2.0)
+    assert b.supervisor.mode == "inactive"
+    return b, link
+
+
+_frames = st.one_of(
+    st.binary(max_size=300),
+    st.builds(lambda m, s: p.encode_frame(m, s), st.one_of(
+        st.builds(p.SensorReport, st.integers(0, 2**32 - 1), st.integers(0, 255), st.integers(0, 65535),
+                  st.lists(st.builds(p.ChannelReport, st.integers(0, 65535), st.integers(0, 65535),
+                                     st.integers(0, 255), st.integers(0, 255)), max_size=8).map(tuple)),
+        st.builds(p.Info, st.integers(0, 255), st.integers(0, 255), st.integers(0, 255), st.integers(0, 255),
+                  st.integers(0, 64), st.integers(1, 16), st.integers(0, 65535), st.integers(-2**31, 2**31 - 1),
+                  st.integers(-2**31, 2**31 - 1), st.integers(0, 2**32 - 1)),
+        st.builds(p.Ack, st.integers(0, 65535), st.integers(0, 255), st.integers(0, 255)),
+        st.builds(p.Fault, st.integers(0, 2**32 - 1), st.integers(0, 255), st.integers(0, 255), st.integers(0, 65535)),
+    ), st.integers(0, 65535)),
+)
+
+
+@settings(max_examples=150, deadline=None, derandomize=True)
+@given(st.lists(_frames, max_size=12), st.booleans())
+def test_any_line_input_never_crashes_the_tick_and_duty_stays_legal(chunks, active):
+    b, link = _handshaken_bridge()
+    if active:
+        link.feed(p.encode_frame(p.SensorReport(100, p.STATUS_CONFIGURED, 0, (p.ChannelReport(410, 0),) * 4), 2))
+        b.tick(2.01)
+        assert b.request_setpoint([5.0, 5.0, 5.0, 5.0])[0]
+    t = 3.0
+    for chunk in chunks:
+        link.feed(chunk)
+        state = b.tick(t)
+        t += 1 / 30
+        assert state.mode in ("unconfigured", "inactive", "active", "fault", "estop")
+        assert all(-1.0 <= d <= 1.0 for d in state.duty)
+        assert np.isfinite(state.measured_kpa).all()
+        if any(x > 25.0 for x in state.measured_kpa):
+            assert state.mode == "fault"
+    cmds = [s for s in link.sent if isinstance(s, p.MotorCommand)]
+    assert all(len(c.duty_q15) >= 4 for c in cmds)
