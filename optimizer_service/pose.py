@@ -102,21 +102,21 @@ class PoseEstimator:
         if self.mode == "fixed" or rule == "given":
             return self.pose
         c = samples_m.mean(axis=0)
-        best = None
+        results = {}
         for ax, ay, az in itertools.product(angles_deg, repeat=3):
             r = Rotation.from_euler("xyz", [ax, ay, az], degrees=True).as_matrix()
             start = np.eye(4)
             start[:3, :3] = r
             start[:3, 3] = c - r @ c
-            pose, fit, rmse = self._icp(samples_m, start @ self.pose, 0.08, iters=30)
-            pose, fit, rmse = self._icp(samples_m, pose, self.max_distance_m, iters=50)
-            score = (round(fit, 2), -rmse)
-            if best is None or score > best[0]:
-                best = (score, pose, fit, rmse)
-        _, pose, fit, rmse = best
+            pose, _, _ = self._icp(samples_m, start @ self.pose, 0.08, iters=30)
+            results[(ax, ay, az)] = self._icp(samples_m, pose, self.max_distance_m, iters=50)
+        best_key = max(results, key=lambda key: (round(results[key][1], 2), -results[key][2]))
+        pose, fit, rmse = results[best_key]
         f0, r0 = self._evaluate(samples_m, self.pose, self.max_distance_m)
         rot_deg, _ = pose_delta(pose @ invert_transform(self.pose))
-        take = rule == "coarse" or rot_deg > self.bound_deg
+        # Trust a large rotation only if it fits well and clearly better than the given frame: a
+        # target unlike the current (e.g. unpressurised) skin can fit badly under any rotation.
+        take = rule == "coarse" or (rot_deg > self.bound_deg and fit >= max(0.5, f0 + 0.05))
         new = pose if take else self.pose
         self.history.append(IcpRecord(self.pose.copy(), new.copy(), f0, r0, fit if take else f0,
                                       rmse if take else r0, False, "coarse"))

@@ -47,12 +47,10 @@ def test_coarse_alignment_brings_a_far_target_home(scene):
     truth = make_transform(r, c - r @ c + np.array([0.03, -0.03, 0.028]))  # 20°, ~5 cm
     assert abs(np.linalg.norm(truth[:3, 3] - (c - r @ c)) - 0.05) < 0.002
     est = PoseEstimator.for_target(Target(mesh.transformed(truth)), mode="bounded")
-    plain = PoseEstimator.for_target(Target(mesh.transformed(truth)), mode="free").update(samples.points_m)
-    plain_err = _err(plain, invert_transform(truth))
     est.coarse_align(samples.points_m, rule="auto")
     pose = est.update(samples.points_m)
     rot_deg, trans_mm = _err(pose, invert_transform(truth))
-    assert rot_deg < 0.5 and trans_mm < 2.0, (rot_deg, trans_mm, "plain ICP:", plain_err)
+    assert rot_deg < 0.5 and trans_mm < 2.0, (rot_deg, trans_mm)
     assert est.history[0].kind == "coarse" and est.history[0].rmse_after_m < est.history[0].rmse_before_m
 
 
