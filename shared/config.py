@@ -91,8 +91,8 @@ class Chamber(Section):
     name: Annotated[str, _m("chamber name, e.g. chest")]
     channel: Annotated[int, _m("microcontroller channel index", ge=0, le=63)]
     min_kpa: Annotated[float, _m("lowest setpoint accepted, kPa gauge")] = 0.0
-    max_kpa: Annotated[float, _m("highest setpoint accepted, kPa gauge", gt=0.0)] = 20.0
-    hard_max_kpa: Annotated[float, _m("measured pressure that trips the over-pressure fault", gt=0.0)] = 25.0
+    max_kpa: Annotated[float, _m("highest setpoint accepted, kPa gauge", gt=0.0)] = 10.0
+    hard_max_kpa: Annotated[float, _m("measured pressure that trips the over-pressure fault", gt=0.0)] = 12.5
     footprint_uv: Annotated[Polygon, _m("where the chamber pushes on the skin (simulation)")] = _d([
         [0.1, 0.1], [0.9, 0.1], [0.9, 0.9], [0.1, 0.9]])
     region_uv: Annotated[Polygon, _m("the optimizer's sub-region of this chamber (regions cover the domain)")] = _d([
@@ -258,19 +258,38 @@ class ScannerConfig(Section):
 
 
 class SimulationConfig(Section):
-    """The virtual rig: skin model, settling and geometry (DESIGN.md §6)."""
+    """The virtual rig: skin model, settling and geometry (DESIGN.md §6; calibration in docs/skin.md)."""
 
     core_full_mesh: Annotated[str, _m("full base body (rigid core)")] = "../../data/bodies/mannequin_base_full.ply"
     core_roi_mesh: Annotated[str, _m("RoI patch of the base body")] = "../../data/bodies/mannequin_base_roi.ply"
     nodes: Annotated[int, _m("skin mesh resolution (nodes)", ge=100, le=20_000)] = 1500
     shear_modulus_kpa: Annotated[float, _m("Ogden shear modulus (Dragon Skin 20)", gt=0.0)] = 75.449
     ogden_alpha: Annotated[float, _m("Ogden exponent (Dragon Skin 20)", gt=0.0)] = 5.836
-    thickness_mm: Annotated[float, _m("skin thickness", gt=0.0)] = 6.0
-    prestretch: Annotated[float, _m("in-plane pre-stretch of the stitched-on skin", ge=1.0, le=1.5)] = 1.03
-    settle_tau_s: Annotated[float, _m("first-order settling time constant, real seconds", ge=0.0)] = 3.0
-    time_scale: Annotated[float, _m("simulated seconds per wall second (>1 runs faster)", gt=0.0)] = 1.0
+    thickness_mm: Annotated[float, _m("skin + bladder wall; calibrated with the pressure limits for 30-60 mm "
+                                      "peak displacement", gt=0.0)] = 10.0
+    prestretch: Annotated[float, _m("horizontal (around the torso), uniaxial pre-stretch of the stitched-on "
+                                    "skin", ge=1.0, lt=1.5)] = 1.03
+    opening_pressure_kpa: Annotated[float, _m("below this a chamber does not lift the stitched skin", ge=0.0)] = 2.0
+    opening_smoothing_kpa: Annotated[float, _m("width of the smooth ramp around the opening pressure", ge=0.0)] = 1.0
+    layer_smoothing_kpa: Annotated[float, _m("width of the smooth max where stacked chambers' pressures cross",
+                                             ge=0.0)] = 0.5
+    contact_stiffness_kpa_per_mm: Annotated[float, _m("core contact penalty, stiff already at zero gap",
+                                                      gt=0.0)] = 300.0
+    newton_max_iter: Annotated[int, _m("Newton iterations before a solve counts as failed", ge=1)] = 60
+    residual_rtol: Annotated[float, _m("force residual / load scale at convergence", gt=0.0)] = 1e-7
+    free_margin_m: Annotated[float, _m("free skin beyond the RoI's top and bottom edges", ge=0.0)] = 0.025
+    bond_band_m: Annotated[float, _m("width of the bonded band outside the free skin", gt=0.0)] = 0.015
+    lateral_margin_m: Annotated[float, _m("planar x margin of the patch beyond the (u, v) domain", ge=0.0)] = 0.03
+    min_normal_z: Annotated[float, _m("the patch stops where the core turns away from the scanner", ge=0.0,
+                                      lt=1.0)] = 0.2
+    settle_tau_s: Annotated[float, _m("first-order settling time constant of the visible shape, real seconds",
+                                      ge=0.0)] = 3.0
+    time_scale: Annotated[float, _m("simulated seconds per wall second of the skin lag (>1 runs faster)",
+                                    gt=0.0)] = 1.0
     hysteresis_mm: Annotated[float, _m("backlash-style hysteresis on the visible shape", ge=0.0)] = 0.0
     surface_rate_hz: Annotated[float, _m("sim/surface publication rate", gt=0.0, le=100.0)] = 10.0
+    resolve_threshold_kpa: Annotated[float, _m("re-solve the skin when a true pressure moved more than this",
+                                               gt=0.0)] = 0.05
     seed: Annotated[int, _m("random seed of the simulation", ge=0)] = 0
 
 

@@ -20,7 +20,7 @@ def test_lab_example_loads_and_differs():
     rig = load_rig(RIGS_DIR / "lab-example.toml")
     assert rig.name == "lab1" and not rig.rig.virtual
     assert rig.serial.port == "/dev/ttyACM0"
-    assert rig.chambers[3].max_kpa == 15.0
+    assert rig.chambers[3].max_kpa == 9.0
 
 
 def test_chambers_come_from_the_file_not_a_constant():
@@ -55,10 +55,10 @@ def test_not_toml_and_missing_file(tmp_path):
 
 def test_check_pressures_rejects_never_clamps():
     rig = load_rig(DEFAULT_RIG)
-    ok = rig.check_pressures([0.0, 5.0, 20.0, 1.0])
-    np.testing.assert_array_equal(ok, [0.0, 5.0, 20.0, 1.0])
-    with pytest.raises(ValueError, match="'lower_waist' is 20.500 kPa, outside"):
-        rig.check_pressures([0.0, 5.0, 20.5, 1.0])
+    ok = rig.check_pressures([0.0, 5.0, 10.0, 1.0])
+    np.testing.assert_array_equal(ok, [0.0, 5.0, 10.0, 1.0])
+    with pytest.raises(ValueError, match="'lower_waist' is 10.500 kPa, outside"):
+        rig.check_pressures([0.0, 5.0, 10.5, 1.0])
     with pytest.raises(ValueError, match="'chest' is not finite"):
         rig.check_pressures([float("nan"), 0, 0, 0])
     with pytest.raises(ValueError, match="3 values.*4 chambers"):
