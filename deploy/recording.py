@@ -1,0 +1,271 @@
+"""``mannequin record`` / ``mannequin replay``: every message of a rig to an MCAP file and back, with its timing.
+
+One MCAP channel per key expression, message encoding ``msgpack`` (the payload bytes exactly as they
+travelled), and the schema named after our message type (``mannequin.BridgeState``, with msgspec's
+JSON schema of it as the schema data). Liveliness changes (``health/<service>``) are recorded too, on
+channels with message encoding ``zenoh-liveliness``, so a replay shows the same services coming and
+going. Log time is when the recorder received a message; replay reproduces those gaps (``--speed``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import queue
+import signal
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Any, Iterator
+
+import msgspec
+import zenoh
+from mcap.exceptions import McapError
+from mcap.reader import make_reader
+from mcap.writer import CompressionType, Writer
+
+from shared import messages as m
+from shared.config import load_rig
+from shared.errors import MannequinError
+from shared.keys import Keys
+from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
+
+MESSAGE_ENCODING = "msgpack"
+LIVELINESS_ENCODING = "zenoh-liveliness"
+SCHEMA_PREFIX = "mannequin."
+PROFILE = "mannequin"
+
+
+def message_types(keys: Keys) -> dict[str, Any]:
+    """Which message type travels on which key (publications only: queries are not recorded)."""
+    return {
+        keys.bridge_state: m.BridgeState,
+        keys.bridge_events: m.Event,
+        keys.scanner_cloud: m.CloudFrame,
+        keys.scanner_events: m.Event,
+        keys.optimizer_progress: m.OptimizerUpdate,
+        keys.optimizer_events: m.Event,
+        keys.sim_surface: m.SimSurface,
+    }
+
+
+def schema_name(type_: Any) -> str:
+    """``mannequin.BridgeState``; a union is named after its alias in shared.messages."""
+    for name in ("OptimizerUpdate", "JobRequest"):
+        if getattr(m, name) is type_:
+            return SCHEMA_PREFIX + name
+    return SCHEMA_PREFIX + type_.__name__
+
+
+@dataclass(frozen=True)
+class Record:
+    """One recorded message: key, payload bytes, receive time (ns since the epoch), what it is."""
+
+    key: str
+    payload: bytes
+    log_time_ns: int
+    encoding: str = MESSAGE_ENCODING  # or LIVELINESS_ENCODING (payload b"put" / b"delete")
+    zenoh_encoding: str = ""
+
+
+class McapRecorder:
+    """Writes Records to an MCAP file: a channel per key, a schema per message type (pure file I/O)."""
+
+    def __init__(self, stream: IO[bytes], keys: Keys):
+        self.keys = keys
+        self._types = message_types(keys)
+        self._writer = Writer(stream, compression=CompressionType.ZSTD)
+        self._writer.start(profile=PROFILE, library="mannequin-record")
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._seq: dict[int, int] = {}
+        self.count = 0  # data messages (liveliness changes not counted)
+
+    def _schema_id(self, key: str, encoding: str) -> int:
+        type_ = self._types.get(key) if encoding == MESSAGE_ENCODING else None
+        if type_ is None:
+            return 0  # no schema: bytes we do not know (or a liveliness change)
+        name = schema_name(type_)
+        if name not in self._schemas:
+            data = msgspec.json.encode(msgspec.json.schema(type_))
+            self._schemas[name] = self._writer.register_schema(name=name, encoding="jsonschema", data=data)
+        return self._schemas[name]
+
+    def add(self, rec: Record) -> None:
+        ch = self._channels.get((rec.key, rec.encoding))
+        if ch is None:
+            meta = {"zenoh_encoding": rec.zenoh_encoding} if rec.zenoh_encoding else {}
+            ch = self._writer.register_channel(topic=rec.key, message_encoding=rec.encoding,
+                                               schema_id=self._schema_id(rec.key, rec.encoding), metadata=meta)
+            self._channels[(rec.key, rec.encoding)] = ch
+        seq = self._seq.get(ch, 0)
+        self._seq[ch] = seq + 1
+        self._writer.add_message(channel_id=ch, log_time=rec.log_time_ns, data=rec.payload,
+                                 publish_time=rec.log_time_ns, sequence=seq)
+        if rec.encoding == MESSAGE_ENCODING:
+            self.count += 1
+
+    def finish(self) -> None:
+        self._writer.finish()
+
+
+def read_records(path: str | Path) -> Iterator[tuple[Record, str]]:
+    """(Record, schema name) of every message of an MCAP file in log-time order."""
+    with open(path, "rb") as f:
+        try:
+            reader = make_reader(f)
+            for schema, channel, message in reader.iter_messages(log_time_order=True):
+                yield (Record(key=channel.topic, payload=bytes(message.data), log_time_ns=message.log_time,
+                              encoding=channel.message_encoding,
+                              zenoh_encoding=channel.metadata.get("zenoh_encoding", "")),
+                       schema.name if schema else "")
+        except (McapError, ValueError, EOFError, KeyError) as exc:
+            raise MannequinError(f"{path}: not a readable MCAP recording: {exc}") from None
+
+
+def _rekey(key: str, src: Keys, dst: Keys | None) -> str:
+    if dst is None or not key.startswith(src.root + "/"):
+        return key
+    return dst.root + key[len(src.root):]
+
+
+# ----------------------------------------------------------------------------------------------------
+
+def _record_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mannequin record", description=__doc__.split("\n\n")[0])
+    p.add_argument("out", metavar="OUT.mcap", help="file to write (replaced if it exists)")
+    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--count", type=int, default=0,
+                   help="stop after this many data messages, liveliness changes not counted (0: until Ctrl-C)")
+    p.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
+    add_zenoh_arguments(p)
+    return p
+
+
+def record_main(argv: list[str] | None = None) -> int:
+    args = _record_parser().parse_args(argv)
+    prog = "mannequin record"
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    inbox: queue.Queue[Record] = queue.Queue()  # Zenoh callbacks only enqueue; the file is ours
+
+    def on_sample(sample: zenoh.Sample) -> None:
+        if sample.kind == zenoh.SampleKind.PUT:
+            inbox.put(Record(str(sample.key_expr), sample.payload.to_bytes(), time.time_ns(),
+                             zenoh_encoding=str(sample.encoding)))
+
+    def on_token(sample: zenoh.Sample) -> None:
+        kind = b"put" if sample.kind == zenoh.SampleKind.PUT else b"delete"
+        inbox.put(Record(str(sample.key_expr), kind, time.time_ns(), encoding=LIVELINESS_ENCODING))
+
+    try:
+        rig = load_rig(args.rig)
+        keys = Keys(rig.name)
+        out = Path(args.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        stream = open(out, "wb")
+    except (MannequinError, OSError) as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    recorder = McapRecorder(stream, keys)
+    try:
+        with ServiceSession("record", keys, zenoh_config_from_args(args, rig)) as s:
+            s.track(s.session.declare_subscriber(keys.all, on_sample))
+            s.track(s.session.liveliness().declare_subscriber(keys.health_all, on_token, history=True))
+            print(f"{prog}: ready, recording {keys.all} to {out}", flush=True)
+            deadline = time.monotonic() + args.duration if args.duration > 0 else None
+            while not stop.is_set():
+                try:
+                    rec = inbox.get(timeout=0.1)
+                except queue.Empty:
+                    rec = None
+                if rec is not None and rec.key != keys.health("record"):
+                    recorder.add(rec)
+                if args.count and recorder.count >= args.count:
+                    break
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+    except MannequinError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        recorder.finish()
+        stream.close()
+    print(f"{prog}: wrote {recorder.count} message(s) to {out}", flush=True)
+    return 0
+
+
+def _replay_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mannequin replay", description="Republish an MCAP recording with its "
+                                                                     "original timing.")
+    p.add_argument("recording", metavar="IN.mcap")
+    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml): its Zenoh settings")
+    p.add_argument("--speed", type=float, default=1.0, help="time factor (2: twice as fast; 0: as fast as possible)")
+    p.add_argument("--as-rig", metavar="NAME", help="republish under mannequin/NAME/ instead of the recorded rig")
+    p.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
+                   help="wait up to S seconds until every recorded key has a subscriber before starting")
+    p.add_argument("--no-liveliness", action="store_true", help="do not re-declare the recorded health tokens")
+    add_zenoh_arguments(p)
+    return p
+
+
+def replay_main(argv: list[str] | None = None) -> int:
+    args = _replay_parser().parse_args(argv)
+    prog = "mannequin replay"
+    if args.speed < 0 or args.speed != args.speed:
+        print(f"{prog}: --speed must be >= 0, got {args.speed}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    try:
+        rig = load_rig(args.rig)
+        src_keys = Keys(rig.name)
+        dst_keys = Keys(args.as_rig) if args.as_rig else None
+        records = list(read_records(args.recording))
+        if not records:
+            raise MannequinError(f"{args.recording}: holds no messages")
+        data_keys = sorted({r.key for r, _ in records if r.encoding != LIVELINESS_ENCODING})
+        with ServiceSession("replay", dst_keys or src_keys, zenoh_config_from_args(args, rig)) as s:
+            pubs = {k: s.track(s.session.declare_publisher(_rekey(k, src_keys, dst_keys),
+                                                           congestion_control=zenoh.CongestionControl.BLOCK))
+                    for k in data_keys}
+            if args.wait_subscribers > 0:
+                deadline = time.monotonic() + args.wait_subscribers
+                while not all(p.matching_status for p in pubs.values()) and time.monotonic() < deadline:
+                    if stop.wait(0.02):
+                        return 0
+            print(f"{prog}: ready, {len(records)} message(s) on {len(data_keys)} key(s) at speed {args.speed:g}",
+                  flush=True)
+            tokens: dict[str, Any] = {}
+            t0_rec = records[0][0].log_time_ns
+            t0 = time.monotonic()
+            sent = 0
+            for rec, _schema in records:
+                if args.speed > 0:
+                    due = t0 + (rec.log_time_ns - t0_rec) / 1e9 / args.speed
+                    if stop.wait(max(due - time.monotonic(), 0.0)):
+                        break
+                elif stop.is_set():
+                    break
+                if rec.encoding == LIVELINESS_ENCODING:
+                    if args.no_liveliness:
+                        continue
+                    key = _rekey(rec.key, src_keys, dst_keys)
+                    if rec.payload == b"put" and key not in tokens:
+                        tokens[key] = s.session.liveliness().declare_token(key)
+                    elif rec.payload == b"delete" and key in tokens:
+                        tokens.pop(key).undeclare()
+                    continue
+                kw = {"encoding": rec.zenoh_encoding} if rec.zenoh_encoding else {}
+                pubs[rec.key].put(rec.payload, **kw)
+                sent += 1
+            for token in tokens.values():
+                token.undeclare()
+    except MannequinError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    print(f"{prog}: done, {sent} message(s) republished", flush=True)
+    return 0

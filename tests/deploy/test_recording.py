@@ -1,0 +1,108 @@
+"""Record → replay round trip across processes: same keys, same payload bytes, same order, timing scaled."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from deploy.recording import LIVELINESS_ENCODING, MESSAGE_ENCODING, read_records
+from shared import messages as m
+from shared.keys import Keys
+from shared.session import ServiceSession, make_zenoh_config
+from tests.support import Proc, mannequin, wait_until
+
+KEYS = Keys("sim")
+GAP_S = 0.04
+
+
+def stream(n_states: int = 12) -> list[tuple[str, bytes, str]]:
+    """A small, seeded, deterministic mix of what a running rig publishes: (key, payload, schema name)."""
+    rng = np.random.default_rng(7)
+    out = []
+    for i in range(n_states):
+        measured = rng.uniform(0, 10, 4).round(3).tolist()
+        st = m.BridgeState(seq=i, stamp_ns=1_000 + i, mono_ns=i, mode="active", measured_kpa=measured,
+                           setpoint_kpa=[5.0] * 4, duty=[0.1] * 4, faults=["overpressure:chest"] if i == 5 else [])
+        out.append((KEYS.bridge_state, m.encode(st), "mannequin.BridgeState"))
+        if i % 4 == 0:
+            prog = m.JobProgress(job_id="j1", stamp_ns=i, actuation=i, step=i // 4, kind="probe", a_kpa=measured,
+                                 D=1.0 / (i + 1), mean_err_mm=3.0, max_err_mm=9.0)
+            out.append((KEYS.optimizer_progress, m.encode(prog), "mannequin.OptimizerUpdate"))
+    pts = rng.normal(size=(500, 3)).astype(np.float32)
+    cloud = m.CloudFrame(seq=1, stamp_ns=5, frame_id="mannequin", source="virtual", points=m.NDArray.from_numpy(pts))
+    out.append((KEYS.scanner_cloud, m.encode(cloud), "mannequin.CloudFrame"))
+    out.append((KEYS.bridge_events, m.encode(m.Event(stamp_ns=9, service="bridge", kind="fault", code="x")),
+                "mannequin.Event"))
+    out.append((KEYS.root + "/custom/raw", b"\x00not msgpack\xff", ""))  # unknown keys are kept as bytes
+    return out
+
+
+def data(path):
+    return [(r.key, r.payload, r.log_time_ns, name) for r, name in read_records(path) if r.encoding == MESSAGE_ENCODING]
+
+
+def test_record_then_replay_round_trip(router, tmp_path):
+    # Client mode: in peer mode (the rig default) a replay that starts publishing the moment it sees a
+    # subscriber lost the stream in 1 of 3 runs here, while the two peers were still meeting directly.
+    sent = stream()
+    first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
+    rec1 = Proc(mannequin("record", str(first), "--connect", router, "--mode", "client", "--count", str(len(sent))), "record1", tmp_path)
+    rec1.wait_for(r"mannequin record: ready", 30)
+    conf = make_zenoh_config(mode="client", connect=[router], listen=[])
+    with ServiceSession("producer", KEYS, conf) as s:
+        pubs = {k: s.track(s.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK))
+                for k in {k for k, _, _ in sent}}
+        wait_until(lambda: all(p.matching_status for p in pubs.values()), 20, "the recorder's subscriber")
+        t0 = time.monotonic()
+        for i, (key, payload, _) in enumerate(sent):
+            time.sleep(max(t0 + i * GAP_S - time.monotonic(), 0))  # a paced stream, not a wait on an outcome
+            pubs[key].put(payload)
+        assert rec1.popen.wait(30) == 0, rec1.output
+    rec1.stop()
+    got1 = data(first)
+    assert [(k, p) for k, p, _, _ in got1] == [(k, p) for k, p, _ in sent]
+    assert [n for *_, n in got1] == [n for *_, n in sent]  # schema names
+    # the producer's presence was recorded too
+    assert any(r.encoding == LIVELINESS_ENCODING and r.key == KEYS.health("producer") for r, _ in read_records(first))
+
+    rec2 = Proc(mannequin("record", str(second), "--connect", router, "--mode", "client", "--count", str(len(sent))), "record2", tmp_path)
+    rec2.wait_for(r"mannequin record: ready", 30)
+    replay = Proc(mannequin("replay", str(first), "--connect", router, "--mode", "client", "--speed", "2", "--wait-subscribers", "20"),
+                  "replay", tmp_path)
+    assert replay.popen.wait(60) == 0, replay.output
+    assert rec2.popen.wait(30) == 0, rec2.output
+    replay.stop(), rec2.stop()
+    got2 = data(second)
+    assert [(k, p) for k, p, _, _ in got2] == [(k, p) for k, p, _ in sent]
+    span1 = (got1[-1][2] - got1[0][2]) / 1e9
+    span2 = (got2[-1][2] - got2[0][2]) / 1e9
+    assert span1 >= GAP_S * (len(sent) - 1) * 0.9
+    assert span2 == pytest.approx(span1 / 2, rel=0.3), (span1, span2)
+
+
+def test_recorder_stops_cleanly_on_sigterm_with_a_valid_file(router, tmp_path):
+    out = tmp_path / "idle.mcap"
+    rec = Proc(mannequin("record", str(out), "--connect", router), "record", tmp_path)
+    rec.wait_for(r"mannequin record: ready", 30)
+    assert rec.stop() == 0, rec.output
+    assert "wrote 0 message(s)" in rec.output
+    assert data(out) == []  # a readable, empty recording
+
+
+def test_replay_rejects_a_file_that_is_not_mcap(tmp_path):
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(b"definitely not an mcap file")
+    proc = Proc(mannequin("replay", str(bad), "--connect", "tcp/127.0.0.1:9"), "replay-bad", tmp_path)
+    assert proc.popen.wait(30) == 1
+    proc.stop()
+    assert "not a readable MCAP recording" in proc.output
+
+
+def test_replay_rejects_a_negative_speed(tmp_path):
+    proc = Proc(mannequin("replay", "x.mcap", "--speed", "-1"), "replay-speed", tmp_path)
+    assert proc.popen.wait(30) == 2
+    proc.stop()
+    assert "--speed must be >= 0" in proc.output
