@@ -11,11 +11,14 @@ from simulation.emulator import Emulator
 from tests.support import wait_until
 
 
-def make_rig(tmp_path, *, rate_hz: float = 30.0, time_scale: float = 1.0, **safety):
+def make_rig(tmp_path, *, rate_hz: float = 30.0, time_scale: float = 1.0, wide: bool = False, **safety):
     """The sim rig with its serial link under ``tmp_path`` and the control rate scaled with the emulator's
-    time (so the loop sees the same simulated-time period and the firmware watchdog the same command gap)."""
+    time (so the loop sees the same simulated-time period and the firmware watchdog the same command gap).
+    ``wide``: chamber limits 20 / 25 kPa (the emulator's syringes reach ~26 kPa) for the 0 → 15 kPa step."""
     rig = load_rig()
     r = msgspec.structs.replace
+    if wide:
+        rig = r(rig, chambers=[r(c, max_kpa=20.0, hard_max_kpa=25.0) for c in rig.chambers])
     return r(rig, serial=r(rig.serial, port=str(tmp_path / "tty"), reconnect_s=0.05, hello_retry_s=0.1),
              control=r(rig.control, rate_hz=rate_hz * time_scale),
              safety=r(rig.safety, **safety) if safety else rig.safety,

@@ -60,7 +60,7 @@ def _step(emu, bridge, rec, sp, timeout_s):
 
 
 def test_step_response_of_every_chamber_at_real_time(rig_factory, stack):
-    emu, bridge, rec = stack(rig_factory())
+    emu, bridge, rec = stack(rig_factory(wide=True))
     sp = [15.0, 15.0, 15.0, 15.0]
     overshoot, settle = _step(emu, bridge, rec, sp, 15)
     print(f"real time 0→15 kPa: overshoot % {np.round(overshoot, 2)}, settling s {np.round(settle, 2)}")
@@ -70,8 +70,11 @@ def test_step_response_of_every_chamber_at_real_time(rig_factory, stack):
 
 
 def test_tracking_a_setpoint_sequence_at_3x_and_100_hz(rig_factory, stack):
-    emu, bridge, rec = stack(rig_factory(rate_hz=100.0 / 3, time_scale=3.0))
-    for sp in ([15.0, 10.0, 5.0, 20.0], [5.0, 18.0, 12.0, 8.0], [0.0, 0.0, 0.0, 0.0]):
+    rig = rig_factory(rate_hz=100.0 / 3, time_scale=3.0)
+    emu, bridge, rec = stack(rig)
+    top = rig.max_kpa()
+    for frac in ([0.9, 0.6, 0.3, 1.0], [0.3, 0.9, 0.7, 0.5], [0.0, 0.0, 0.0, 0.0]):
+        sp = [float(x) for x in np.round(np.asarray(frac) * top, 3)]
         overshoot, settle = _step(emu, bridge, rec, sp, 20)
         print(f"3x {sp}: overshoot % {np.round(overshoot, 2)}, settling s {np.round(settle, 2)}")
         assert np.all(settle <= 3.0), (sp, settle)
@@ -81,9 +84,10 @@ def test_tracking_a_setpoint_sequence_at_3x_and_100_hz(rig_factory, stack):
 
 
 def test_out_of_range_setpoint_is_rejected_and_nothing_moves(rig_factory, stack):
-    emu, bridge, rec = stack(rig_factory(time_scale=3.0))
+    rig = rig_factory(time_scale=3.0)
+    emu, bridge, rec = stack(rig)
     before = emu.firmware.plant.position.copy()
-    for bad, word in (([1, 1, 1, 20.5], "belly"), ([1, 1, 1], "4 chambers"), ([1, float("nan"), 1, 1], "not finite"),
+    for bad, word in (([1, 1, 1, rig.chambers[3].max_kpa + 0.5], "belly"), ([1, 1, 1], "4 chambers"), ([1, float("nan"), 1, 1], "not finite"),
                       ([-1, 1, 1, 1], "chest")):
         ok, why, _ = bridge.request_setpoint(bad)
         assert not ok and word in why
@@ -95,14 +99,16 @@ def test_out_of_range_setpoint_is_rejected_and_nothing_moves(rig_factory, stack)
 
 
 def test_overpressure_stops_the_motors_within_one_tick(rig_factory, stack):
-    emu, bridge, rec = stack(rig_factory())
-    ok, why, _ = bridge.request_setpoint([12.0, 12.0, 12.0, 12.0])
+    rig = rig_factory()
+    emu, bridge, rec = stack(rig)
+    chest = rig.chambers[0]
+    ok, why, _ = bridge.request_setpoint(list(0.6 * rig.max_kpa()))
     assert ok, why
-    wait_until(lambda: rec.states[-1].settled, 10, "settled at 12 kPa")
+    wait_until(lambda: rec.states[-1].settled, 10, "settled at 60 % of the limits")
     t_inject = emu.sim_time_s
-    emu.inject_overpressure(0, 27.0)
+    emu.inject_overpressure(0, chest.hard_max_kpa + 2.0)
     wait_until(lambda: bridge.supervisor.mode == "fault", 2, "over-pressure fault")
-    over = [s for s in list(rec.states) if s.measured_kpa[0] > 25.0]
+    over = [s for s in list(rec.states) if s.measured_kpa[0] > chest.hard_max_kpa]
     first = over[0]  # the very tick that first saw the pressure already vents and stops
     assert first.mode == "fault" and "overpressure:chest" in first.faults
     assert first.duty[0] == pytest.approx(-1.0) and first.duty[1:] == [0.0, 0.0, 0.0]
@@ -110,7 +116,7 @@ def test_overpressure_stops_the_motors_within_one_tick(rig_factory, stack):
     reaction_s = emu.firmware.first_nonpositive_after_us * 1e-6 - t_inject
     period = 1 / 30
     assert reaction_s <= period + 1 / 60 + 0.02, reaction_s  # one tick + one report period + pty latency
-    wait_until(lambda: emu.true_pressures_kpa()[0] < 20.0, 5, "chest vented below its max")
+    wait_until(lambda: emu.true_pressures_kpa()[0] < chest.max_kpa, 5, "chest vented below its max")
     ok, why, _ = bridge.request_setpoint([5.0, 5.0, 5.0, 5.0])
     assert not ok and "fault" in why and "overpressure" in why  # latched until an explicit reset
     ok, engaged, why = bridge.request_estop("reset", "test")
@@ -121,7 +127,7 @@ def test_overpressure_stops_the_motors_within_one_tick(rig_factory, stack):
 
 def test_silent_emulator_faults_and_recovers(rig_factory, stack):
     emu, bridge, rec = stack(rig_factory(time_scale=2.0))
-    assert bridge.request_setpoint([10.0, 10.0, 10.0, 10.0])[0]
+    assert bridge.request_setpoint([8.0, 8.0, 8.0, 8.0])[0]
     wait_until(lambda: rec.states[-1].settled, 10, "settled")
     emu.go_silent()
     wait_until(lambda: "stale_reports" in bridge.supervisor.faults, 2, "stale-report fault")
@@ -149,7 +155,7 @@ def test_port_closed_and_reopened_reconnects(rig_factory, stack):
 def test_noisy_line_is_counted_and_the_loop_keeps_control(rig_factory, stack):
     emu, bridge, rec = stack(rig_factory(time_scale=2.0))
     emu.corrupt_bytes(0.002)
-    assert bridge.request_setpoint([10.0, 10.0, 10.0, 10.0])[0]
+    assert bridge.request_setpoint([8.0, 8.0, 8.0, 8.0])[0]
     wait_until(lambda: rec.states[-1].settled, 10, "settled on a noisy line")
     assert bridge.link.decoder.stats.crc_errors + bridge.link.decoder.stats.other_errors > 0
     emu.corrupt_bytes(0.5)  # a storm: link unusable
@@ -161,7 +167,7 @@ def test_noisy_line_is_counted_and_the_loop_keeps_control(rig_factory, stack):
 
 def test_estop_latches_until_reset(rig_factory, stack):
     emu, bridge, rec = stack(rig_factory(time_scale=2.0))
-    assert bridge.request_setpoint([10.0, 10.0, 10.0, 10.0])[0]
+    assert bridge.request_setpoint([8.0, 8.0, 8.0, 8.0])[0]
     wait_until(lambda: emu.true_pressures_kpa().min() > 3.0, 5, "inflating")
     assert bridge.request_estop("engage", "test", "operator") == (True, True, "")
     wait_until(lambda: emu.firmware.estop, 2, "firmware latched the stop")

@@ -82,7 +82,7 @@ def test_supervisor_lifecycle_rejections_and_latches():
     assert not ok and "unconfigured" in why
     sup.link_configured(True)
     assert sup.mode == "inactive"
-    ok, why = sup.check_setpoint([1, 1, 1, 21])
+    ok, why = sup.check_setpoint([1, 1, 1, rig.chambers[3].max_kpa + 1])
     assert not ok and "belly" in why and "outside its limits" in why  # rejected, not clamped
     ok, why = sup.check_setpoint([1, 1, 1])
     assert not ok and "4 chambers" in why
@@ -90,11 +90,12 @@ def test_supervisor_lifecycle_rejections_and_latches():
     sup.activate()
     assert sup.mode == "active"
     np.testing.assert_allclose(sup.allowed_duty(np.array([0.5, 0.5, 0.5, 0.5]), np.zeros(4)), 0.5)
-    over = sup.check_pressures(np.array([26.0, 1, 1, 1]))
+    hot = rig.chambers[0].hard_max_kpa + 1
+    over = sup.check_pressures(np.array([hot, 1, 1, 1]))
     assert over == [0] and sup.mode == "fault"
-    np.testing.assert_allclose(sup.allowed_duty(np.array([0.5] * 4), np.array([26.0, 1, 1, 1])),
+    np.testing.assert_allclose(sup.allowed_duty(np.array([0.5] * 4), np.array([hot, 1, 1, 1])),
                                [rig.safety.vent_duty, 0, 0, 0])
-    assert sup.reset(np.array([26.0, 1, 1, 1]), "test")[0] is False  # still over: refused
+    assert sup.reset(np.array([hot, 1, 1, 1]), "test")[0] is False  # still over: refused
     assert sup.reset(np.array([5.0, 1, 1, 1]), "test") == (True, "")
     assert sup.mode == "inactive"  # back, but not active: a new setpoint is needed
     sup.engage_estop("test", "because")

@@ -92,7 +92,7 @@ def test_any_line_input_never_crashes_the_tick_and_duty_stays_legal(chunks, acti
         assert state.mode in ("unconfigured", "inactive", "active", "fault", "estop")
         assert all(-1.0 <= d <= 1.0 for d in state.duty)
         assert np.isfinite(state.measured_kpa).all()
-        if any(x > 25.0 for x in state.measured_kpa):
+        if np.any(np.asarray(state.measured_kpa) > b.rig.hard_max_kpa()):
             assert state.mode == "fault"
     cmds = [s for s in link.sent if isinstance(s, p.MotorCommand)]
     assert all(len(c.duty_q15) >= 4 for c in cmds)

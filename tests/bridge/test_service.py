@@ -48,13 +48,13 @@ def test_bridge_and_emulator_processes_over_zenoh(router, tmp_path):
                     return states[-1] if states else None
 
             wait_until(lambda: (s := drain()) is not None and s.mode == "inactive", 20, "bridge inactive on the bus")
-            alive = [str(r.ok.key_expr) for r in z.liveliness().get(KEYS.health("bridge"), timeout=2) if r.ok]
-            assert alive == [KEYS.health("bridge")]
+            wait_until(lambda: [str(r.ok.key_expr) for r in z.liveliness().get(KEYS.health("bridge"), timeout=1)
+                                if r.ok] == [KEYS.health("bridge")], 10, "the bridge's liveliness token")
 
-            ok = _query(z, KEYS.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[10, 8, 6, 12],
+            ok = _query(z, KEYS.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[8, 6, 4, 9],
                                                                             request_id="a")), m.SetpointReply)
-            assert ok.accepted and ok.request_id == "a" and ok.setpoint_kpa == [10, 8, 6, 12], ok
-            wait_until(lambda: (s := drain()) is not None and s.settled and s.setpoint_kpa == [10, 8, 6, 12],
+            assert ok.accepted and ok.request_id == "a" and ok.setpoint_kpa == [8, 6, 4, 9], ok
+            wait_until(lambda: (s := drain()) is not None and s.settled and s.setpoint_kpa == [8, 6, 4, 9],
                        20, "settled state over Zenoh")
 
             bad = _query(z, KEYS.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[10, 8, 6, 30])),
@@ -63,7 +63,7 @@ def test_bridge_and_emulator_processes_over_zenoh(router, tmp_path):
             garbage = _query(z, KEYS.bridge_setpoint, b"\x93\xff not msgpack", m.SetpointReply)
             assert not garbage.accepted and "SetpointRequest" in garbage.reason
             wait_until(lambda: drain() and any(e.code == "bad_payload" for e in events), 5, "bad_payload event")
-            assert drain().setpoint_kpa == [10, 8, 6, 12]  # nothing changed, loop still running
+            assert drain().setpoint_kpa == [8, 6, 4, 9]  # nothing changed, loop still running
 
             st = _query(z, KEYS.bridge_status, b"", m.ServiceStatus)
             assert st.service == "bridge" and st.info["firmware"]["n_channels"] == 4
