@@ -1,0 +1,65 @@
+"""The virtual rig's physical world, sans-I/O: true chamber pressures in, the visible skin out.
+
+:class:`VirtualWorld` re-solves the skin equilibrium when a true pressure has moved (warm-started)
+and lets the visible shape follow it with the settling lag, in simulated time. The rig process
+(:mod:`simulation.cli`) feeds it the emulator's true pressures and publishes the result; tests drive
+it directly with their own clock.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from shared.config import RigConfig
+
+from .skin import SkinSolveError
+from .world import settling_for, skin_model_for
+
+
+@dataclass(frozen=True)
+class WorldSnapshot:
+    """What the world looks like at one instant."""
+
+    sim_time_s: float
+    vertices_m: np.ndarray  # visible skin nodes (N, 3), mannequin frame
+    triangles: np.ndarray  # (M, 3) int32
+    pressure_kpa: np.ndarray  # true pressures the equilibrium was solved for
+    settled: bool  # visible shape within tolerance of the equilibrium
+
+
+class VirtualWorld:
+    """Skin equilibrium + settling lag of one rig, advanced by the caller."""
+
+    def __init__(self, rig: RigConfig):
+        self.rig = rig
+        self.model = skin_model_for(rig)
+        self.settling = settling_for(rig, self.model)
+        self.threshold_kpa = rig.simulation.resolve_threshold_kpa
+        self._solved_for = np.zeros(rig.k)
+        self._t_s = float("-inf")
+        self.solves = 0
+        self.failed_solves = 0
+        self.last_solve_s = 0.0
+        self.last_error = ""
+
+    def update(self, pressure_kpa: np.ndarray, t_s: float) -> WorldSnapshot:
+        """Take the true pressures at monotonic wall time ``t_s``; re-solve if they moved; advance the lag."""
+        p = np.clip(np.asarray(pressure_kpa, dtype=np.float64), 0.0, None)  # below atmosphere the skin rests
+        if np.max(np.abs(p - self._solved_for)) > self.threshold_kpa:
+            try:
+                state = self.model.solve(p, warm=True)
+            except SkinSolveError as exc:  # keep the last equilibrium; the next change tries again
+                self.failed_solves += 1
+                self.last_error = str(exc)
+            else:
+                self.solves += 1
+                self.last_solve_s = state.solve_time_s
+                self._solved_for = p
+                self.settling.set_target(state.nodes_m)
+        if t_s >= self._t_s:
+            self.settling.advance_to(t_s)
+            self._t_s = t_s
+        return WorldSnapshot(self._t_s, self.settling.visible_m.copy(), self.model.triangles,
+                             self._solved_for.copy(), bool(self.settling.settled()))

@@ -1,0 +1,78 @@
+"""The virtual rig: the world follows true pressures with the settling lag; the rig process publishes it."""
+
+import signal
+
+import numpy as np
+import pytest
+import zenoh
+
+from shared import messages as msg
+from shared.config import ZenohConfig, load_rig
+from shared.keys import Keys
+from shared.session import make_zenoh_config, open_session
+from simulation.rig import VirtualWorld
+from tests.support import Proc, mannequin, wait_until
+
+
+@pytest.fixture(scope="module")
+def rig():
+    return load_rig()
+
+
+def test_world_lags_behind_the_equilibrium_then_settles(rig):
+    world = VirtualWorld(rig)
+    rest = world.update(np.zeros(rig.k), 0.0)
+    assert rest.settled and world.solves == 0  # nothing moved: no solve
+    tau = rig.simulation.settle_tau_s / rig.simulation.time_scale
+    p = np.array([8.0, 0.0, 0.0, 0.0])
+    first = world.update(p, 0.0)
+    assert world.solves == 1 and not first.settled
+    np.testing.assert_allclose(first.vertices_m, rest.vertices_m)  # no time has passed: nothing visible yet
+    target = world.model.solve(p).nodes_m
+    after_tau = world.update(p, tau)
+    lift = np.linalg.norm(target - rest.vertices_m, axis=1).max()
+    gap = np.linalg.norm(target - after_tau.vertices_m, axis=1).max()
+    assert gap == pytest.approx(lift * np.exp(-1.0), rel=0.05)  # first-order lag: e^-1 left after one tau
+    done = world.update(p, 12 * tau)
+    assert done.settled and world.solves == 1  # same pressures: no new solve
+
+
+def test_small_pressure_noise_does_not_trigger_a_resolve(rig):
+    world = VirtualWorld(rig)
+    world.update(np.full(rig.k, 4.0), 0.0)
+    n = world.solves
+    world.update(np.full(rig.k, 4.0) + rig.simulation.resolve_threshold_kpa / 2, 0.1)
+    assert world.solves == n
+
+
+def test_rig_process_publishes_the_surface_and_answers_status(router, tmp_path, rig):
+    link = tmp_path / "tty"
+    proc = Proc(mannequin("sim", "--connect", router, "--link", str(link)), "sim", tmp_path)
+    session = open_session(make_zenoh_config(ZenohConfig(connect=[router])))
+    try:
+        proc.wait_for(r"mannequin sim: ready", 60)
+        assert link.is_symlink()
+        keys = Keys(rig.name)
+        sub = session.declare_subscriber(keys.sim_surface, zenoh.handlers.RingChannel(4))
+        surface = wait_until(lambda: sub.try_recv(), 20, "a sim/surface sample")
+        s = msg.decode(surface.payload.to_bytes(), msg.SimSurface)
+        v = s.mesh.vertices.to_numpy()
+        assert v.shape[1] == 3 and len(v) > 1000 and s.pressure_kpa == [0.0] * rig.k
+        seqs = {s.seq}
+
+        def more_surfaces():
+            sample = sub.try_recv()
+            if sample is not None:
+                seqs.add(msg.decode(sample.payload.to_bytes(), msg.SimSurface).seq)
+            return len(seqs) >= 5
+
+        wait_until(more_surfaces, 10, "five surfaces")
+        replies = list(session.get(keys.sim_status, timeout=10))
+        status = msg.decode(replies[0].ok.payload.to_bytes(), msg.ServiceStatus)
+        assert status.service == "sim" and status.info["link"] == str(link)
+        sub.undeclare()
+    finally:
+        session.close()
+        proc.signal(signal.SIGTERM)
+        assert proc.stop() == 0, proc.output
+    assert not link.exists()  # the emulator removes its link on the way out
