@@ -1,6 +1,7 @@
 """Key expressions: built in one place, and nowhere else."""
 
 import ast
+import re
 from pathlib import Path
 
 import pytest
@@ -9,6 +10,8 @@ from shared.errors import ConfigError
 from shared.keys import Keys
 
 ROOT = Path(__file__).resolve().parent.parent
+# a key expression starts with the prefix; a file path like /tmp/mannequin/logs is not a key
+KEY_PREFIX = re.compile(r"(?<![/\w.-])mannequin/")
 PRODUCT_PACKAGES = ["shared", "firmware_bridge", "scanner_service", "optimizer_service", "simulation", "deploy", "bench"]
 
 
@@ -54,6 +57,6 @@ def test_no_module_but_keys_spells_the_prefix():
             if path == ROOT / "shared" / "keys.py":
                 continue
             for node in _string_literals(ast.parse(path.read_text(), str(path))):
-                if "mannequin/" in node.value:
+                if KEY_PREFIX.search(node.value):
                     offenders.append(f"{path.relative_to(ROOT)}:{node.lineno}: {node.value!r}")
     assert not offenders, "build keys with shared.keys.Keys instead:\n" + "\n".join(offenders)
