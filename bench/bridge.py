@@ -90,8 +90,11 @@ def rtt(router: str, link: str, n: int, tmp: Path) -> tuple[np.ndarray, np.ndarr
                 assert replies, key
                 return time.perf_counter() - t, replies[0].ok.payload.to_bytes()
 
-            wait_until(lambda: m.decode(get(keys.bridge_status, b"")[1], m.ServiceStatus).info["mode"] == "inactive",
-                       20, "bridge inactive")
+            def inactive():
+                replies = [r for r in z.get(keys.bridge_status, timeout=1) if r.ok is not None]
+                return replies and m.decode(replies[0].ok.payload.to_bytes(), m.ServiceStatus).info["mode"] == "inactive"
+
+            wait_until(inactive, 20, "bridge inactive")
             a, b = [], []
             for i in range(n):  # interleaved, so both see the same machine load
                 dt, _ = get(empty_key, b"")
