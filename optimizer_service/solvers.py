@@ -143,6 +143,7 @@ class Solver:
         self.base: Record | None = None  # current accepted point
         self.base_eval: Evaluation | None = None
         self._t_last = options.line_step_kpa  # line-search start, adapted to the last accepted step
+        self._delta = options.delta_kpa  # probe step; halved (down to Δ/4) when a step finds no descent
         self._gen = self._run()
         self._pending: Trial | None = None
         self._started = False
@@ -242,7 +243,7 @@ class Solver:
         grad = np.zeros(self.k)
         best, best_ev = None, None
         for i in range(self.k):
-            h = self.options.delta_kpa
+            h = self._delta
             while True:
                 if a[i] + h <= self.hi[i]:
                     hs = h
@@ -346,6 +347,11 @@ class GdsSolver(Solver):
             self.steps += 1
             improved, jac = yield from self._gds_step()
             if not improved:
+                # Forward differences over Δ see the curvature of a narrow valley as slope; a finer
+                # probe (still well above scan noise) often finds the way on.
+                if self._delta / 2 >= self.options.delta_kpa / 4 - 1e-12:
+                    self._delta /= 2
+                    continue
                 self.reason = "no descent along the gradient (line search exhausted)"
                 return
             if self._converged(d_prev):

@@ -27,7 +27,7 @@ def _ramp(a: np.ndarray) -> np.ndarray:
     return np.where(x <= 0, 0.0, np.where(x < RAMP_KPA, x * x / (2 * RAMP_KPA), x - RAMP_KPA / 2))
 
 
-def _window(t: np.ndarray, lo: float, hi: float, w: float = 0.3) -> np.ndarray:
+def _window(t: np.ndarray, lo: float, hi: float, w: float = 0.16) -> np.ndarray:
     """Smooth 0→1→0 window over [lo, hi] in a unit parameter."""
     return 1.0 / (1.0 + np.exp(-(t - lo) / (w / 4))) * 1.0 / (1.0 + np.exp((t - hi) / (w / 4)))
 

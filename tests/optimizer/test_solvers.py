@@ -3,6 +3,7 @@ response), limits never left, replay of a log without new actuations. Plant: the
 
 from __future__ import annotations
 
+import msgspec
 import numpy as np
 import pytest
 from hypothesis import given, settings, strategies as st
@@ -13,7 +14,7 @@ from optimizer_service.pose import PoseEstimator
 from optimizer_service.sampling import Sampler
 from optimizer_service.solvers import (ReplayMismatch, SolverOptions, broyden_inverse_update, make_solver,
                                        observe, pinv_guarded, replay, run)
-from shared.config import load_rig, parse_rig
+from shared.config import load_rig
 from tests.optimizer.analytic import OPENING_KPA, AnalyticPlant, AnalyticSurface
 
 A_TRUE = np.array([7.3, 5.6, 9.4, 4.7])
@@ -109,9 +110,10 @@ def test_flat_response_grows_the_probe_instead_of_stopping():
 
 def test_no_trial_leaves_tight_limits():
     """Limits below the target's pressures: the solvers must stop at the limit, never beyond it."""
-    text = open(load_rig().resolve("sim.toml")).read().replace("max_kpa = 20.0", "max_kpa = 6.0", 2)
-    rig = parse_rig(text, base_dir=load_rig().base_dir)
-    assert rig.max_kpa()[0] == 6.0 and rig.max_kpa()[1] == 6.0
+    base = load_rig()
+    chambers = [msgspec.structs.replace(c, max_kpa=6.0) if i < 2 else c for i, c in enumerate(base.chambers)]
+    rig = msgspec.structs.replace(base, chambers=chambers)
+    assert rig.max_kpa()[0] == 6.0 and rig.max_kpa()[1] == 6.0 and A_TRUE[0] > 6.0
     for name in ("hybrid", "gds", "incremental"):
         target, sampler, obj, plant, options = _setup(rig, line_step_kpa=8.0)
         res = run(_make(name, rig, target, obj, options), plant, sampler)
