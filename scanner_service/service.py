@@ -206,6 +206,7 @@ class ScannerService:
 
     def _acquire_loop(self) -> None:
         backoff = self.cfg.retry_min_s
+        failing = False
         while not self.stop.is_set():
             try:
                 self.source.open()
@@ -214,6 +215,9 @@ class ScannerService:
                 for frame in self.source.frames(self.stop):
                     self._accept(frame)
                     backoff = self.cfg.retry_min_s
+                    if failing:
+                        failing = False
+                        self._event("fault_cleared", "source_recovered", f"{self.cfg.source}: frames again")
                     skipped = getattr(getattr(self.source, "ticker", None), "skipped", 0)
                     with self._lock:
                         self.counters["source_skipped"] = skipped
@@ -223,9 +227,11 @@ class ScannerService:
                 self._event("info", "source_finished", str(exc))
                 return
             except SourceError as exc:
+                failing = True
                 self._set_state("retrying")
                 self._error("source_failed", f"{exc}; retrying in {backoff:g} s")
             except Exception as exc:  # a bug or a library error in a source must not end the service
+                failing = True
                 self._set_state("retrying")
                 self._error("source_failed", f"{self.cfg.source} source raised {type(exc).__name__}: {exc}; "
                                              f"retrying in {backoff:g} s")

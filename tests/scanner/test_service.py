@@ -15,7 +15,7 @@ from scanner_service import client
 from scanner_service.processing import process_cloud
 from shared import messages as msg
 from shared.config import ZenohConfig, load_rig
-from shared.geometry import bodies_dir, load_mesh, save_point_cloud
+from shared.geometry import bodies_dir, load_mesh, load_point_cloud, save_point_cloud
 from shared.keys import Keys
 from shared.session import make_zenoh_config
 from simulation.virtual_scanner import VirtualScanner
@@ -212,10 +212,13 @@ def test_replay_source_end_to_end_skips_a_corrupt_file(router, session, tmp_path
         frames = frames_of(sub)[-9:]
         assert rate_of(frames) == pytest.approx(RATE_HZ, rel=0.25)
         assert all(f["source"] == "replay" and f["frame_id"] == "mannequin" and f["normals"] for f in frames)
-        # the three files come round in order: z steps of +5 mm, +5 mm, -10 mm
-        z = np.array([f["zmean"] for f in frames])
-        steps = np.round(np.diff(z) * 1000).astype(int)
-        assert set(steps.tolist()) == {5, -10} and (steps == 5).sum() >= 4
+        # the three good files come round in order (seq counts acquired frames): recognise each frame's
+        # file by its mean depth, 5 mm apart, as processed here from the same file
+        expected = np.array([process_cloud(load_point_cloud(scans / f"scan_{i}.ply")[0], rig.scanner)
+                             .points[:, 2].mean() for i in range(3)])
+        for f in frames:
+            err = np.abs(expected - f["zmean"])
+            assert err.min() < 0.001 and int(err.argmin()) == (f["seq"] - 1) % 3, (f, expected)
         bad = events.find("corrupt_file")
         assert len(bad) == 1 and "scan_1x.ply" in bad[0].message
         assert scanner.stop() == 0
@@ -288,4 +291,40 @@ def test_a_stalled_subscriber_does_not_slow_the_stream(router, session, tmp_path
     finally:
         for p in reversed(procs):
             p.signal(signal.SIGCONT)
+            p.stop()
+
+
+def test_a_failing_source_is_reported_retried_with_back_off_and_recovers(router, session, tmp_path):
+    scans = tmp_path / "later"  # does not exist yet: the replay source fails until it does
+    rig_path = write_rig(tmp_path / "rig.toml", RIG, SCANNER + f'replay_path = "{scans}"\nsource = "replay"\n',
+                         VIRTUAL)
+    keys = Keys(RIG)
+    events = EventLog(session, keys)
+    procs = []
+    try:
+        scanner = start(mannequin("scanner", "--rig", str(rig_path), "--connect", router), "scanner", tmp_path,
+                        r"mannequin scanner: ready")
+        procs.append(scanner)
+        wait_until(lambda: len(events.find("source_failed")) >= 3, 20, "three failed attempts")
+        fails = events.find("source_failed")
+        assert "neither a folder nor a file" in fails[0].message and str(scans) in fails[0].message
+        waits = [float(re.search(r"retrying in (\S+) s", e.message).group(1)) for e in fails[:3]]
+        assert waits == [0.2, 0.4, 0.8]  # doubling from retry_min_s
+        gaps_s = np.diff([e.stamp_ns for e in fails[:3]]) / 1e9
+        assert (gaps_s >= np.array(waits[:2]) * 0.9).all()
+        st = client.status(session, keys).info  # answering while the source is down
+        assert st["state"] == "retrying" and "neither a folder" in st["last_error"]
+        r = client.capture(session, keys, timeout_s=0.3)
+        assert not r.ok and "retrying" in r.reason
+
+        scans.mkdir()
+        mesh = load_mesh(bodies_dir() / "mannequin_base_roi.ply")
+        save_point_cloud(scans / "a.ply", VirtualScanner(load_rig(rig_path).scanner).scan_mesh(mesh))
+        r = client.capture(session, keys, timeout_s=15)
+        assert r.ok and r.frame.source == "replay", r.reason
+        assert client.status(session, keys).info["state"] == "running"
+        assert scanner.stop() == 0
+    finally:
+        events.sub.undeclare()
+        for p in reversed(procs):
             p.stop()
