@@ -112,6 +112,15 @@ def test_stale_state_and_a_finished_job(tmp_path):
 def test_monitor_live_snapshot(router, tmp_path):
     mon = Proc(mannequin("monitor", "--connect", router, "--mode", "client", "--snapshot-after", "3"), "monitor",
                tmp_path)
+    try:
+        _publish_until_exit(mon, router)
+    finally:
+        rc = mon.stop()
+    assert rc == 0, mon.output
+    assert "bridge: inactive" in mon.output and "3.50" in mon.output
+
+
+def _publish_until_exit(mon: Proc, router: str) -> None:
     mon.wait_for(r"mannequin monitor: ready", 30)
     conf = make_zenoh_config(mode="client", connect=[router], listen=[])
     with open_session(conf) as s:
@@ -128,5 +137,3 @@ def test_monitor_live_snapshot(router, tmp_path):
                 pass
         token.undeclare()
         pub.undeclare()
-    assert mon.stop() == 0, mon.output
-    assert "bridge: inactive" in mon.output and "3.50" in mon.output

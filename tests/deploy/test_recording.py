@@ -49,32 +49,43 @@ def test_record_then_replay_round_trip(router, tmp_path):
     # subscriber lost the stream in 1 of 3 runs here, while the two peers were still meeting directly.
     sent = stream()
     first, second = tmp_path / "first.mcap", tmp_path / "second.mcap"
-    rec1 = Proc(mannequin("record", str(first), "--connect", router, "--mode", "client", "--count", str(len(sent))), "record1", tmp_path)
-    rec1.wait_for(r"mannequin record: ready", 30)
-    conf = make_zenoh_config(mode="client", connect=[router], listen=[])
-    with ServiceSession("producer", KEYS, conf) as s:
-        pubs = {k: s.track(s.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK))
-                for k in {k for k, _, _ in sent}}
-        wait_until(lambda: all(p.matching_status for p in pubs.values()), 20, "the recorder's subscriber")
-        t0 = time.monotonic()
-        for i, (key, payload, _) in enumerate(sent):
-            time.sleep(max(t0 + i * GAP_S - time.monotonic(), 0))  # a paced stream, not a wait on an outcome
-            pubs[key].put(payload)
-        assert rec1.popen.wait(30) == 0, rec1.output
-    rec1.stop()
-    got1 = data(first)
-    assert [(k, p) for k, p, _, _ in got1] == [(k, p) for k, p, _ in sent]
-    assert [n for *_, n in got1] == [n for *_, n in sent]  # schema names
-    # the producer's presence was recorded too
-    assert any(r.encoding == LIVELINESS_ENCODING and r.key == KEYS.health("producer") for r, _ in read_records(first))
+    procs = []
 
-    rec2 = Proc(mannequin("record", str(second), "--connect", router, "--mode", "client", "--count", str(len(sent))), "record2", tmp_path)
-    rec2.wait_for(r"mannequin record: ready", 30)
-    replay = Proc(mannequin("replay", str(first), "--connect", router, "--mode", "client", "--speed", "2", "--wait-subscribers", "20"),
-                  "replay", tmp_path)
-    assert replay.popen.wait(60) == 0, replay.output
-    assert rec2.popen.wait(30) == 0, rec2.output
-    replay.stop(), rec2.stop()
+    def start(*args, name):
+        procs.append(Proc(mannequin(*args), name, tmp_path))
+        return procs[-1]
+
+    try:
+        rec1 = start("record", str(first), "--connect", router, "--mode", "client", "--count", str(len(sent)),
+                     name="record1")
+        rec1.wait_for(r"mannequin record: ready", 30)
+        conf = make_zenoh_config(mode="client", connect=[router], listen=[])
+        with ServiceSession("producer", KEYS, conf) as s:
+            pubs = {k: s.track(s.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK))
+                    for k in {k for k, _, _ in sent}}
+            wait_until(lambda: all(p.matching_status for p in pubs.values()), 20, "the recorder's subscriber")
+            t0 = time.monotonic()
+            for i, (key, payload, _) in enumerate(sent):
+                time.sleep(max(t0 + i * GAP_S - time.monotonic(), 0))  # a paced stream, not a wait on an outcome
+                pubs[key].put(payload)
+            assert rec1.popen.wait(30) == 0, rec1.output
+        got1 = data(first)
+        assert [(k, p) for k, p, _, _ in got1] == [(k, p) for k, p, _ in sent]
+        assert [n for *_, n in got1] == [n for *_, n in sent]  # schema names
+        # the producer's presence was recorded too
+        assert any(r.encoding == LIVELINESS_ENCODING and r.key == KEYS.health("producer")
+                   for r, _ in read_records(first))
+
+        rec2 = start("record", str(second), "--connect", router, "--mode", "client", "--count", str(len(sent)),
+                     name="record2")
+        rec2.wait_for(r"mannequin record: ready", 30)
+        replay = start("replay", str(first), "--connect", router, "--mode", "client", "--speed", "2",
+                       "--wait-subscribers", "20", name="replay")
+        assert replay.popen.wait(60) == 0, replay.output
+        assert rec2.popen.wait(30) == 0, rec2.output
+    finally:
+        for p in procs:
+            p.stop()
     got2 = data(second)
     assert [(k, p) for k, p, _, _ in got2] == [(k, p) for k, p, _ in sent]
     span1 = (got1[-1][2] - got1[0][2]) / 1e9
