@@ -336,6 +336,23 @@ class OptimizerConfig(Section):
     run_dir: Annotated[str, _m("where job run folders go")] = "../../runs"
 
 
+class JobsConfig(Section):
+    """Shape jobs over Zenoh: how the optimizer service drives the rig (ServicePlant) and keeps records."""
+
+    setpoint_timeout_s: Annotated[float, _m("wait for the bridge to acknowledge a setpoint", gt=0.0)] = 5.0
+    settle_timeout_s: Annotated[float, _m("wait for the bridge's settled signal", gt=0.0)] = 60.0
+    shape_tol_mm: Annotated[float, _m("shape settled: mean sample change between consecutive captures",
+                                      gt=0.0)] = 0.25
+    shape_interval_s: Annotated[float, _m("time between the captures compared for shape settling", gt=0.0)] = 0.5
+    shape_timeout_s: Annotated[float, _m("give up waiting for the shape to settle (then use the last scan)",
+                                         gt=0.0)] = 60.0
+    capture_frames: Annotated[int, _m("frames fused per measurement", ge=1, le=64)] = 3
+    capture_timeout_s: Annotated[float, _m("wait for one capture reply", gt=0.0)] = 10.0
+    pause_timeout_s: Annotated[float, _m("a job pauses this long for a missing service before it fails",
+                                         gt=0.0)] = 120.0
+    run_dir: Annotated[str, _m("where job run folders go (relative: to the rig file's folder)")] = "../../runs"
+
+
 def _default_chambers() -> list[Chamber]:
     rect = lambda u0, u1, v0, v1: [[u0, v0], [u1, v0], [u1, v1], [u0, v1]]  # noqa: E731
     return [
@@ -365,6 +382,7 @@ class RigConfig(Section):
     optimizer: OptimizerConfig = msgspec.field(default_factory=OptimizerConfig)
     base_dir: Annotated[str, _m("set by load_rig: folder relative paths are resolved against")] = ""
     emulator: EmulatorConfig = msgspec.field(default_factory=EmulatorConfig)
+    jobs: JobsConfig = msgspec.field(default_factory=JobsConfig)
 
     def __post_init__(self) -> None:
         names = [c.name for c in self.chambers]

@@ -1,0 +1,175 @@
+"""Shape jobs: a solver, a plant and a run folder, run to the end or resumed from the folder's log.
+
+Pure of Zenoh: the plant is whatever is passed in (``ServicePlant`` in the job service, ``SimPlant``
+in tests), progress goes to a callback. Resuming replays the logged observations into a fresh
+solver (``solvers.replay``), so no finished actuation is repeated.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import threading
+import time
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from shared import messages as msg
+from shared.config import RigConfig
+from shared.errors import MannequinError
+from shared.geometry import Mesh
+from shared.units import now_ns
+
+from .objective import Objective, Target
+from .plant import Plant
+from .pose import PoseEstimator
+from .runlog import JobSpec, RunFolder
+from .sampling import Sampler
+from .solvers import Record, Solver, SolveResult, SolverOptions, make_solver, observe, replay
+
+
+class JobError(MannequinError):
+    """A job request that cannot be run (bad options, a target outside the reachable frame, ...)."""
+
+
+@dataclass
+class SolveSetup:
+    """Everything a solve needs besides the plant."""
+
+    solver: Solver
+    sampler: Sampler
+    target: Target
+
+
+def build_solve(rig: RigConfig, target_mesh: Mesh, solver_name: str = "hybrid", options: dict | None = None,
+                initial_kpa=None, max_steps: int | None = None, pose_mode: str | None = None) -> SolveSetup:
+    """Sampler, target, objective, pose estimator and solver for one job, from the rig's [optimizer]."""
+    opt = rig.optimizer
+    known = {f.name for f in dataclasses.fields(SolverOptions)}
+    unknown = sorted(set(options or {}) - known)
+    if unknown:
+        raise JobError(f"unknown solver option(s) {unknown}; known: {sorted(known)}")
+    try:
+        sopts = SolverOptions.from_config(opt, **{**(options or {}), "max_steps": max_steps})
+    except TypeError as exc:
+        raise JobError(f"bad solver options: {exc}") from None
+    sampler = Sampler(rig.roi)
+    target = Target(target_mesh)
+    objective = Objective(target, rig.chambers, sampler.grid_uv, opt.normal_weight)
+    mode = pose_mode or opt.pose_mode
+    pose = PoseEstimator.for_target(target, mode=mode, bound_deg=opt.pose_bound_deg, bound_mm=opt.pose_bound_mm)
+    a0 = np.zeros(rig.k) if initial_kpa is None else np.asarray(initial_kpa, np.float64)
+    try:
+        solver = make_solver(solver_name, objective, pose, rig.min_kpa(), rig.max_kpa(), a0, sopts)
+    except ValueError as exc:
+        raise JobError(str(exc)) from None
+    return SolveSetup(solver, sampler, target)
+
+
+def progress_message(job_id: str, rec: Record) -> msg.JobProgress:
+    return msg.JobProgress(job_id=job_id, stamp_ns=now_ns(), actuation=rec.actuation, step=rec.step, kind=rec.kind,
+                           a_kpa=[float(x) for x in rec.a_kpa], D=float(rec.D), mean_err_mm=float(rec.mean_err_mm),
+                           max_err_mm=float(rec.max_err_mm), d=[float(x) for x in rec.d],
+                           pose=[float(x) for x in np.asarray(rec.pose).ravel()])
+
+
+def result_message(job_id: str, res: SolveResult | None, *, state: str, solver: str, wall_s: float, run_dir: str,
+                   reason: str = "") -> msg.JobResult:
+    if res is None:
+        return msg.JobResult(job_id=job_id, state=state, solver=solver, actuations=0, steps=0, wall_s=wall_s,
+                             reason=reason, run_dir=run_dir)
+    return msg.JobResult(
+        job_id=job_id, state=state, solver=solver, actuations=res.actuations, steps=res.steps,
+        broyden_steps=res.broyden_steps, a_opt_kpa=[float(x) for x in res.a_opt_kpa],
+        pose=[float(x) for x in np.asarray(res.pose).ravel()], pose_mode=res.pose_mode,
+        pose_bound_hit=res.pose_bound_hit, mean_err_mm=res.mean_err_mm, max_err_mm=res.max_err_mm,
+        mean_err_given_frame_mm=res.given_frame.mean_err_mm, max_err_given_frame_mm=res.given_frame.max_err_mm,
+        D=res.D, D_history=[float(r.D) for r in res.history],
+        mean_err_history_mm=[float(r.mean_err_mm) for r in res.history], wall_s=wall_s,
+        reason=reason or res.reason, run_dir=run_dir)
+
+
+class Job:
+    """One shape job: runs in the caller's thread (``run()``), cancellable from any thread."""
+
+    def __init__(self, rig: RigConfig, spec: JobSpec, target: Mesh, run: RunFolder, plant: Plant,
+                 on_progress: Callable[[msg.JobProgress], None] | None = None,
+                 on_note: Callable[[str], None] | None = None):
+        self.rig, self.spec, self.run_folder, self.plant = rig, spec, run, plant
+        self.setup = build_solve(rig, target, spec.solver, spec.options, spec.initial_kpa, spec.max_steps,
+                                 spec.pose_mode)
+        self.on_progress = on_progress or (lambda p: None)
+        self.on_note = on_note or (lambda s: None)
+        self._cancel = threading.Event()
+        self.state = "queued"
+        self.message = ""
+        self.last: Record | None = None
+        self.replayed = 0
+        self.started_ns = now_ns()
+        self.ended_ns = 0
+        self.result: msg.JobResult | None = None
+
+    @property
+    def solver(self) -> Solver:
+        return self.setup.solver
+
+    def cancel(self) -> None:
+        self._cancel.set()
+
+    def resume(self) -> int:
+        """Replay the run folder's log into the solver; returns how many actuations were replayed."""
+        logged = self.run_folder.actuations()
+        self.replayed = replay(self.solver, ((la.a_kpa, la.obs) for la in logged))
+        if self.solver.history:
+            self.last = self.solver.history[-1]
+        self.run_folder.note(f"resumed after {self.replayed} logged actuations")
+        return self.replayed
+
+    def status(self) -> msg.JobStatus:
+        last = self.last
+        return msg.JobStatus(job_id=self.spec.job_id, state=self.state, solver=self.spec.solver,
+                             target_name=self.spec.target_name, actuations=len(self.solver.history),
+                             steps=self.solver.steps, D=None if last is None else float(last.D),
+                             mean_err_mm=None if last is None else float(last.mean_err_mm),
+                             max_err_mm=None if last is None else float(last.max_err_mm), message=self.message,
+                             run_dir=str(self.run_folder.path), started_ns=self.started_ns, ended_ns=self.ended_ns)
+
+    def note(self, text: str) -> None:
+        self.message = text
+        self.run_folder.note(text)
+        self.on_note(text)
+
+    def run(self) -> msg.JobResult:
+        """Ask/actuate/tell until the solver finishes, the job is cancelled or the rig fails."""
+        from .plant import PlantError  # noqa: F401  (documented failure type of plants)
+
+        t0 = time.monotonic()
+        self.state = "running"
+        state, reason = "done", ""
+        try:
+            while (trial := self.solver.ask()) is not None:
+                if self._cancel.is_set():
+                    state, reason = "cancelled", "cancelled by request"
+                    break
+                measurement = self.plant.actuate(trial.a_kpa)
+                rec = self.solver.tell(observe(self.setup.sampler, measurement))
+                self.run_folder.append(rec)  # on disk before anyone hears of it
+                self.last = rec
+                self.on_progress(progress_message(self.spec.job_id, rec))
+        except MannequinError as exc:
+            state, reason = "failed", str(exc)
+            safe = getattr(self.plant, "safe_stop", None)
+            if callable(safe):
+                reason += f"; {safe()}"
+        res = None
+        if self.solver.history:
+            res = self.solver.result()
+        self.state = state
+        self.ended_ns = now_ns()
+        self.result = result_message(self.spec.job_id, res, state=state, solver=self.spec.solver,
+                                     wall_s=time.monotonic() - t0, run_dir=str(self.run_folder.path), reason=reason)
+        self.message = reason or (res.reason if res else "")
+        self.run_folder.write_result(msg.to_builtins(self.result) | {"replayed_actuations": self.replayed,
+                                                                     "target": self.spec.target_name})
+        return self.result

@@ -1,0 +1,168 @@
+"""A job's run folder: everything needed to inspect it or resume it after a crash.
+
+::
+
+    RUN_DIR/
+      job.json          what was asked (solver, options, initial pressures, pose mode, seed)
+      rig.json          the rig configuration the job ran with
+      target.ply        the target mesh (metres, the frame it was given in)
+      actuations.jsonl  one line per actuation, appended and flushed to disk before the next one
+      result.json       the final result (absent while running or after a crash)
+      events.log        human-readable notes (pauses, faults)
+
+A line is written only after its actuation's scan was evaluated, and is flushed and fsync'ed, so a
+``kill -9`` loses at most the actuation in flight. A torn last line (a crash mid-write) is ignored
+on reading. Floats are written with Python's shortest round-trip repr, so replaying the log gives
+the solver bit-identical observations.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import msgspec
+import numpy as np
+
+from shared.config import RigConfig
+from shared.errors import MannequinError
+from shared.geometry import Mesh, load_mesh, save_mesh
+from shared.units import now_ns
+
+from .solvers import Observation, Record
+
+
+class RunFolderError(MannequinError):
+    """A run folder that is missing pieces or holds something we cannot read (names the file)."""
+
+
+class JobSpec(msgspec.Struct, kw_only=True, forbid_unknown_fields=True):
+    """What a job was asked to do (``job.json``)."""
+
+    job_id: str
+    target_name: str
+    solver: str = "hybrid"
+    options: dict[str, bool | int | float | str] = {}
+    initial_kpa: list[float] | None = None
+    max_steps: int | None = None
+    pose_mode: str | None = None
+    seed: int = 0
+    plant: str = "service"
+    created_ns: int = 0
+
+
+@dataclass(frozen=True)
+class LoggedActuation:
+    """One line of ``actuations.jsonl``, decoded."""
+
+    actuation: int
+    step: int
+    kind: str
+    a_kpa: np.ndarray
+    obs: Observation
+    D: float
+    mean_err_mm: float
+    max_err_mm: float
+
+
+def _floats(a) -> list:
+    return np.asarray(a, dtype=np.float64).tolist()
+
+
+class RunFolder:
+    """Writes and reads one job's run folder."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+
+    # -- writing --------------------------------------------------------------------------------------
+    @classmethod
+    def create(cls, root: str | Path, spec: JobSpec, rig: RigConfig, target: Mesh) -> "RunFolder":
+        path = Path(root) / spec.job_id
+        path.mkdir(parents=True, exist_ok=False)
+        run = cls(path)
+        run._write_json("job.json", msgspec.to_builtins(spec))
+        run._write_json("rig.json", msgspec.to_builtins(rig))
+        save_mesh(path / "target.ply", target)
+        (path / "actuations.jsonl").touch()
+        return run
+
+    def _write_json(self, name: str, obj) -> None:
+        tmp = self.path / f".{name}.tmp"
+        with open(tmp, "w") as f:
+            json.dump(obj, f, indent=1)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.path / name)  # atomic: a reader never sees half a file
+
+    def append(self, rec: Record) -> None:
+        """Append one actuation and force it to disk before returning."""
+        line = json.dumps({
+            "actuation": rec.actuation, "step": rec.step, "kind": rec.kind, "a_kpa": _floats(rec.a_kpa),
+            "pressure_kpa": _floats(rec.obs.pressure_kpa), "points_m": _floats(rec.obs.points_m),
+            "normals": _floats(rec.obs.normals), "D": float(rec.D), "mean_err_mm": float(rec.mean_err_mm),
+            "max_err_mm": float(rec.max_err_mm), "pose": _floats(rec.pose),
+            "stamp_ns": now_ns()}, allow_nan=False)
+        with open(self.path / "actuations.jsonl", "a") as f:
+            f.write(line + "\n")
+            f.flush()
+            os.fsync(f.fileno())
+
+    def note(self, text: str) -> None:
+        with open(self.path / "events.log", "a") as f:
+            f.write(f"{now_ns()} {text}\n")
+
+    def write_result(self, result: dict) -> None:
+        self._write_json("result.json", result)
+
+    # -- reading --------------------------------------------------------------------------------------
+    def spec(self) -> JobSpec:
+        return msgspec.convert(self._read_json("job.json"), JobSpec)
+
+    def rig(self) -> RigConfig:
+        try:
+            return msgspec.convert(self._read_json("rig.json"), RigConfig)
+        except msgspec.ValidationError as exc:
+            raise RunFolderError(f"{self.path / 'rig.json'}: {exc}") from None
+
+    def target(self) -> Mesh:
+        return load_mesh(self.path / "target.ply", units="m")
+
+    def result(self) -> dict | None:
+        return self._read_json("result.json") if (self.path / "result.json").exists() else None
+
+    def _read_json(self, name: str):
+        p = self.path / name
+        try:
+            return json.loads(p.read_text())
+        except FileNotFoundError:
+            raise RunFolderError(f"{p}: missing (is {self.path} a run folder?)") from None
+        except json.JSONDecodeError as exc:
+            raise RunFolderError(f"{p}: not valid JSON: {exc}") from None
+
+    def actuations(self) -> list[LoggedActuation]:
+        """Every complete line of the log, in order; a torn last line is dropped."""
+        p = self.path / "actuations.jsonl"
+        if not p.exists():
+            raise RunFolderError(f"{p}: missing (is {self.path} a run folder?)")
+        out: list[LoggedActuation] = []
+        lines = p.read_text().split("\n")
+        for i, line in enumerate(lines):
+            if not line.strip():
+                continue
+            try:
+                d = json.loads(line)
+                obs = Observation(np.asarray(d["points_m"], np.float64), np.asarray(d["normals"], np.float64),
+                                  np.asarray(d["pressure_kpa"], np.float64))
+                out.append(LoggedActuation(int(d["actuation"]), int(d["step"]), str(d["kind"]),
+                                           np.asarray(d["a_kpa"], np.float64), obs, float(d["D"]),
+                                           float(d["mean_err_mm"]), float(d["max_err_mm"])))
+            except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+                if i >= len(lines) - 2:  # the last line: torn by a crash mid-write
+                    break
+                raise RunFolderError(f"{p}: line {i + 1} is damaged: {exc}") from None
+            if out[-1].actuation != len(out):
+                raise RunFolderError(f"{p}: line {i + 1} holds actuation {out[-1].actuation}, expected {len(out)}")
+        return out

@@ -1,0 +1,197 @@
+"""The Zenoh-backed plant: the real distributed rig behind the same interface as ``SimPlant``.
+
+One actuation = an acknowledged ``bridge/setpoint`` query (a rejection is an error, never retried),
+then the bridge's settled signal on ``bridge/state``, then captures on ``scanner/capture`` until two
+consecutive scans agree (the skin lags the pressures), and the last fused capture is the measurement.
+A missing service is noticed by its liveliness token and named; a scanner that vanishes pauses the
+actuation until it is back (up to ``[jobs].pause_timeout_s``); a bridge fault or estop ends it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import uuid
+from typing import Callable
+
+import numpy as np
+import zenoh
+
+from shared import messages as msg
+from shared.config import RigConfig
+from shared.errors import PayloadError, ServiceUnavailable
+from shared.keys import Keys
+from shared.units import now_ns
+
+from .plant import Measurement, Plant, PlantError
+from .sampling import Sampler, SamplingError
+
+REQUIRED_SERVICES = ("bridge", "scanner")
+
+
+class RigFault(PlantError):
+    """The bridge reported a fault or an emergency stop during an actuation."""
+
+
+def services_missing(session: zenoh.Session, keys: Keys, names=REQUIRED_SERVICES, timeout_s: float = 1.0) -> list[str]:
+    """Which of ``names`` have no liveliness token right now."""
+    from shared.session import services_present
+
+    present = set(services_present(session, keys, timeout_s))
+    return [n for n in names if n not in present]
+
+
+class ServicePlant(Plant):
+    """Drives the rig over Zenoh. ``session`` is an open ``zenoh.Session`` the caller owns."""
+
+    def __init__(self, rig: RigConfig, session: zenoh.Session, *, on_wait: Callable[[str], None] | None = None,
+                 should_stop: Callable[[], bool] | None = None, sampler: Sampler | None = None):
+        super().__init__(rig)
+        self.session = session
+        self.keys = Keys(rig.name)
+        self.cfg = rig.jobs
+        self.on_wait = on_wait or (lambda why: None)
+        self.should_stop = should_stop or (lambda: False)
+        self.sampler = sampler or Sampler(rig.roi)
+        self._state_lock = threading.Lock()
+        self._state: msg.BridgeState | None = None
+        self._state_cond = threading.Condition(self._state_lock)
+        self._bad_states = 0
+        # bridge/state arrives at the control rate: the callback only decodes and stores (no Zenoh calls)
+        self._sub = session.declare_subscriber(self.keys.bridge_state, self._on_state)
+        self.last_state: msg.BridgeState | None = None
+
+    # -- state stream ---------------------------------------------------------------------------------
+    def _on_state(self, sample) -> None:
+        try:
+            state = msg.decode(sample.payload.to_bytes(), msg.BridgeState)
+        except PayloadError:
+            self._bad_states += 1
+            return
+        with self._state_cond:
+            self._state = state
+            self._state_cond.notify_all()
+
+    def _wait_state(self, predicate, timeout_s: float, what: str) -> msg.BridgeState:
+        deadline = time.monotonic() + timeout_s
+        with self._state_cond:
+            while True:
+                s = self._state
+                if s is not None:
+                    if s.mode in ("fault", "estop"):
+                        raise RigFault(f"bridge is in {s.mode}: {', '.join(s.faults) or 'no fault named'}")
+                    if predicate(s):
+                        return s
+                if self.should_stop():
+                    raise PlantError("stopped while waiting for the bridge")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    missing = services_missing(self.session, self.keys, ("bridge",))
+                    if missing:
+                        raise ServiceUnavailable("bridge is not present (no liveliness token)")
+                    raise PlantError(f"timed out after {timeout_s:g} s waiting for {what}")
+                self._state_cond.wait(min(left, 0.25))
+
+    # -- one actuation ----------------------------------------------------------------------------------
+    def _actuate(self, a_kpa: np.ndarray) -> Measurement:
+        self.command(a_kpa)
+        t_cmd = now_ns()
+        state = self._wait_state(
+            lambda s: s.stamp_ns >= t_cmd and s.settled and np.allclose(s.setpoint_kpa, a_kpa, atol=1e-6),
+            self.cfg.settle_timeout_s, f"the bridge to settle at {np.round(a_kpa, 3).tolist()} kPa")
+        frame = self._settled_scan(state.stamp_ns)
+        self.last_state = self._state
+        measured = np.asarray((self._state or state).measured_kpa, np.float64)
+        return Measurement(points_m=np.asarray(frame.points_np(), np.float64),
+                           normals=None if frame.normals is None else np.asarray(frame.normals_np(), np.float64),
+                           pressure_kpa=measured, setpoint_kpa=a_kpa.copy())
+
+    def command(self, a_kpa) -> msg.SetpointReply:
+        """Send one acknowledged setpoint; raise PlantError with the bridge's reason if it is rejected."""
+        req = msg.SetpointRequest(pressure_kpa=[float(x) for x in a_kpa], source="optimizer",
+                                  request_id=uuid.uuid4().hex[:12])
+        replies = list(self.session.get(self.keys.bridge_setpoint, payload=msg.encode(req),
+                                        timeout=self.cfg.setpoint_timeout_s))
+        for r in replies:
+            if r.ok is None:
+                raise PlantError(f"bridge refused the setpoint: {r.err.payload.to_bytes().decode(errors='replace')}")
+            reply = msg.decode(r.ok.payload.to_bytes(), msg.SetpointReply)
+            if not reply.accepted:
+                raise PlantError(f"bridge rejected the setpoint {req.pressure_kpa}: {reply.reason}")
+            return reply
+        if services_missing(self.session, self.keys, ("bridge",)):
+            raise ServiceUnavailable("bridge is not present (no liveliness token)")
+        raise PlantError(f"no reply from the bridge to a setpoint within {self.cfg.setpoint_timeout_s:g} s")
+
+    def capture(self, after_ns: int, n_frames: int | None = None) -> msg.CloudFrame:
+        """A (fused) frame captured after ``after_ns``; pauses while the scanner is absent."""
+        n = n_frames or self.cfg.capture_frames
+        req = msg.CaptureRequest(after_ns=after_ns, n_frames=n, timeout_s=self.cfg.capture_timeout_s)
+        paused_since = None
+        while True:
+            if self.should_stop():
+                raise PlantError("stopped while waiting for a scan")
+            replies = list(self.session.get(self.keys.scanner_capture, payload=msg.encode(req),
+                                            timeout=self.cfg.capture_timeout_s + 2.0,
+                                            congestion_control=zenoh.CongestionControl.BLOCK))
+            why = "no reply"
+            for r in replies:
+                if r.ok is None:
+                    why = r.err.payload.to_bytes().decode(errors="replace")
+                    continue
+                reply = msg.decode(r.ok.payload.to_bytes(), msg.CaptureReply)
+                if reply.ok and reply.frame is not None:
+                    if paused_since is not None:
+                        self.on_wait("")  # resumed
+                    return reply.frame
+                why = reply.reason
+            # no usable frame: the scanner may be gone (restart) — pause until it is back, up to a limit
+            if paused_since is None:
+                paused_since = time.monotonic()
+            waited = time.monotonic() - paused_since
+            if waited > self.cfg.pause_timeout_s:
+                raise ServiceUnavailable(f"scanner gave no capture for {waited:.0f} s (last: {why})")
+            missing = services_missing(self.session, self.keys, ("scanner",), timeout_s=0.5)
+            self.on_wait(f"waiting for the scanner ({'absent' if missing else why})")
+            req = msg.CaptureRequest(after_ns=max(after_ns, now_ns() - 1), n_frames=n,
+                                     timeout_s=self.cfg.capture_timeout_s)
+            if missing:
+                time.sleep(0.5)  # the scanner is absent: poll its presence at a modest rate
+
+    def _settled_scan(self, after_ns: int) -> msg.CloudFrame:
+        """Capture until two consecutive scans' samples agree within ``shape_tol_mm`` (or time out)."""
+        deadline = time.monotonic() + self.cfg.shape_timeout_s
+        frame = self.capture(after_ns)
+        prev = self._samples(frame)
+        while time.monotonic() < deadline:
+            nxt = self.capture(frame.stamp_ns + int(self.cfg.shape_interval_s * 1e9))
+            cur = self._samples(nxt)
+            frame = nxt
+            if prev is not None and cur is not None:
+                change_mm = float(np.mean(np.linalg.norm(cur - prev, axis=1))) * 1000.0
+                if change_mm <= self.cfg.shape_tol_mm:
+                    return frame
+            prev = cur
+        self.on_wait(f"shape did not settle within {self.cfg.shape_timeout_s:g} s: using the last scan")
+        return frame
+
+    def _samples(self, frame: msg.CloudFrame) -> np.ndarray | None:
+        try:
+            return self.sampler.sample(np.asarray(frame.points_np(), np.float64),
+                                       None if frame.normals is None else np.asarray(frame.normals_np())).points_m
+        except SamplingError:
+            return None
+
+    def safe_stop(self) -> str:
+        """Bring the rig to rest: command zero pressure (vents the chambers). Returns what happened."""
+        try:
+            self.command(np.clip(np.zeros(self.rig.k), self.rig.min_kpa(), self.rig.max_kpa()))
+            return "commanded zero pressure"
+        except Exception as exc:  # the bridge may refuse while in estop/fault: it already stopped the motors
+            return f"could not command zero pressure ({exc}); the bridge's own safe state holds"
+
+    def close(self) -> None:
+        try:
+            self._sub.undeclare()
+        except Exception:
+            pass
