@@ -203,7 +203,7 @@ def _replay_parser() -> argparse.ArgumentParser:
     p.add_argument("recording", metavar="IN.mcap")
     p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml): its Zenoh settings")
     p.add_argument("--speed", type=float, default=1.0, help="time factor (2: twice as fast; 0: as fast as possible)")
-    p.add_argument("--as-rig", metavar="NAME", help="republish under mannequin/NAME/ instead of the recorded rig")
+    p.add_argument("--as-rig", metavar="NAME", help="republish under the keys of rig NAME instead of the recorded rig")
     p.add_argument("--wait-subscribers", type=float, default=0.0, metavar="S",
                    help="wait up to S seconds until every recorded key has a subscriber before starting")
     p.add_argument("--no-liveliness", action="store_true", help="do not re-declare the recorded health tokens")
