@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import json
 import signal
 import sys
 import threading
@@ -20,6 +21,16 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def _listening(conf, listen: list[str] | None) -> list[str]:
+    """The endpoints the router listens on: the flags', else the config file's."""
+    if listen:
+        return list(listen)
+    try:
+        return json.loads(conf.get_json("listen/endpoints")) or ["(none)"]
+    except Exception:  # an endpoint map per mode, or a key this Zenoh spells differently
+        return ["(from config)"]
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     listen = args.listen or (None if args.config else [DEFAULT_ROUTER_ENDPOINT])
@@ -33,7 +44,7 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    print(f"mannequin router: ready, zid {session.zid()}, listening on {', '.join(listen or ['(from config)'])}",
+    print(f"mannequin router: ready, zid {session.zid()}, listening on {', '.join(_listening(conf, listen))}",
           flush=True)
     stop.wait()
     session.close()

@@ -47,8 +47,10 @@ def make_ca(out: Path) -> Path:
     return out
 
 
-def start_router(where: Where, config: Path, listen: str, tmp: Path, name: str = "router") -> Proc:
-    proc = Proc(where("router") + mannequin("router", "--config", str(config), "--listen", listen), name, tmp)
+def start_router(where: Where, config: Path, listen: str | None, tmp: Path, name: str = "router") -> Proc:
+    """``mannequin router --config CONFIG`` (``--listen`` overrides the file's endpoints when given)."""
+    args = ["router", "--config", str(config)] + (["--listen", listen] if listen else [])
+    proc = Proc(where("router") + mannequin(*args), name, tmp)
     proc.wait_for(r"mannequin router: ready", 30)
     return proc
 

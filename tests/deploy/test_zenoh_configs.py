@@ -72,3 +72,13 @@ def test_tls_needs_the_lab_ca(tmp_path):
     out = lab.tls_scenario(lab.local, tmp_path, f"tls/127.0.0.1:{port}", f"tls/localhost:{port}")
     assert out["stranger_rc"] == 2 and "connect failed" in out["stranger"], out["stranger"]
     assert "connected" in out["trusted"]
+
+
+def test_router_runs_from_its_config_file(tmp_path):
+    port = free_tcp_port()
+    cfg = lab.derive("router.json5", tmp_path / "router.json5", {"tcp/0.0.0.0:7447": f"tcp/127.0.0.1:{port}"})
+    router = lab.start_router(lab.local, cfg.resolve(), None, tmp_path)  # endpoints from the file
+    try:
+        assert f"listening on tcp/127.0.0.1:{port}" in router.output
+    finally:
+        assert router.stop() == 0, router.output
