@@ -1,0 +1,68 @@
+"""The launcher with the project's real services (those that exist in this build) on loopback.
+
+Uses a copy of sim.toml under its own rig name and serial path, so it cannot meet another test's rig.
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import os
+
+import pytest
+
+from deploy.launcher import Stack
+from shared import messages as m
+from shared.config import load_rig
+from shared.keys import Keys
+from shared.session import make_zenoh_config, open_session, services_present
+from tests.deploy.helpers import pid_alive
+from tests.support import ROOT, free_tcp_port
+
+pytestmark = pytest.mark.slow
+
+MODULES = {"sim": "simulation.cli", "bridge": "firmware_bridge.cli", "scanner": "scanner_service.cli",
+           "optimizer": "optimizer_service.cli"}
+
+
+def _available() -> list[str]:
+    return [n for n, mod in MODULES.items() if importlib.util.find_spec(mod) is not None]
+
+
+def _rig_copy(tmp_path):
+    """sim.toml with its own rig name and pty path; relative paths still resolve (same depth, data linked)."""
+    folder = tmp_path / "deploy" / "rigs"
+    folder.mkdir(parents=True)
+    (tmp_path / "data").symlink_to(ROOT / "data")
+    text = (ROOT / "deploy" / "rigs" / "sim.toml").read_text()
+    name = f"uptest{os.getpid()}"
+    assert 'name = "sim"' in text and 'port = "/tmp/mannequin-sim/tty"' in text
+    text = text.replace('name = "sim"', f'name = "{name}"', 1)
+    text = text.replace('port = "/tmp/mannequin-sim/tty"', f'port = "{tmp_path / "tty"}"', 1)
+    path = folder / "rig.toml"
+    path.write_text(text)
+    return path
+
+
+def test_stack_of_real_services(tmp_path):
+    names = [n for n in _available() if n in ("sim", "bridge", "scanner")]
+    if "sim" not in names or "bridge" not in names:
+        pytest.skip(f"needs the simulation and the bridge; this build has {names}")
+    rig_path = _rig_copy(tmp_path)
+    rig = load_rig(rig_path)
+    keys = Keys(rig.name)
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    stack = Stack(rig, rig_path=rig_path, only=names, endpoint=endpoint, log_dir=tmp_path / "logs", out=None)
+    try:
+        stack.start()
+        assert stack.wait_ready(120), {n: (s.state, s.starts) for n, s in stack.states().items()}
+        pids = [s.pid for s in stack.states().values()]
+        with open_session(make_zenoh_config(mode="client", connect=[endpoint], listen=[])) as s:
+            assert set(names) <= set(services_present(s, keys, 3.0))
+            sub = s.declare_subscriber(keys.bridge_state)
+            state = m.decode(sub.recv().payload.to_bytes(), m.BridgeState)
+            assert len(state.measured_kpa) == rig.k
+            sub.undeclare()
+    finally:
+        stack.stop()
+    assert all(st.state == "stopped" for st in stack.states().values())
+    assert not any(pid_alive(p) for p in pids)
