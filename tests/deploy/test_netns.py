@@ -14,6 +14,7 @@ import subprocess
 import pytest
 
 from tests.deploy import lab
+from tests.support import Proc, mannequin
 
 pytestmark = pytest.mark.netns
 
@@ -113,6 +114,41 @@ def test_messages_cross_without_acl(netlab, tmp_path):
     ep = f"tcp/{ROUTER}:7447"
     out = lab.acl_scenario(netlab.where, tmp_path, ep, ep, acl=False)
     assert "put from=monitor" in out["bridge"] and "put from=optimizer" in out["bridge"]
+
+
+def test_real_services_across_namespaces(netlab, tmp_path):
+    """The router in r, the simulation and the bridge in a, the scanner in b, the monitor in c (client mode)."""
+    from tests.deploy.test_stack_real import _available, _rig_copy
+
+    names = [n for n in _available() if n in ("sim", "bridge", "scanner")]
+    if "sim" not in names or "bridge" not in names:
+        pytest.skip(f"needs the simulation and the bridge; this build has {names}")
+    rig = _rig_copy(tmp_path)
+    ep = f"tcp/{ROUTER}:7447"
+    hosts = {"router": "r", "sim": "a", "bridge": "a", "scanner": "b", "monitor": "c"}
+    where = lambda name: ["ip", "netns", "exec", netlab.ns[hosts[name]]]  # noqa: E731
+    procs = []
+    try:
+        procs.append(Proc(where("router") + mannequin("router", "--listen", ep), "router", tmp_path))
+        procs[-1].wait_for(r"mannequin router: ready", 30)
+        for name in names:
+            procs.append(Proc(where(name) + mannequin(name, "--rig", str(rig), "--connect", ep, "--mode", "client"),
+                              name, tmp_path))
+        for p in procs[1:]:
+            p.wait_for(rf"mannequin {p.name}: ready", 90)
+        mon = Proc(where("monitor") + mannequin("monitor", "--rig", str(rig), "--connect", ep, "--mode", "client",
+                                                "--snapshot-after", "4"), "monitor", tmp_path)
+        procs.append(mon)
+        assert mon.popen.wait(60) == 0, mon.output
+    finally:
+        for p in reversed(procs):
+            p.stop()
+    out = mon.output
+    assert "bridge: " in out and "no state yet" not in out, out  # bridge/state crossed a → r → c
+    services = out.splitlines()[[i for i, line in enumerate(out.splitlines()) if "optimizer" in line][0] + 2]
+    assert services.count("up") >= len(names), out
+    if "scanner" in names:
+        assert " 0 frames" not in out, out  # clouds crossed b → r → c
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is missing (Debian package openssl)")
