@@ -164,3 +164,12 @@ def test_up_rejects_a_bad_only(tmp_path):
     assert proc.popen.wait(30) == 1
     proc.stop()
     assert "--only: nonsense not among this rig's services" in proc.output
+
+
+def test_router_port_in_use_is_one_clear_error(router, tmp_path):
+    from shared.errors import MannequinError
+
+    stack = _stack(tmp_path, [fake_spec("x", router, tmp_path / "x.jsonl")], endpoint=router)
+    with pytest.raises(MannequinError, match="cannot open a Zenoh session"):
+        stack.start()
+    assert stack.states()["x"].starts == 0  # nothing was started

@@ -117,3 +117,13 @@ def test_replay_rejects_a_negative_speed(tmp_path):
     assert proc.popen.wait(30) == 2
     proc.stop()
     assert "--speed must be >= 0" in proc.output
+
+
+def test_as_rig_moves_only_keys_of_the_recorded_rig():
+    from deploy.recording import _rekey
+
+    lab = Keys("lab1")
+    assert _rekey(KEYS.bridge_state, KEYS, lab) == lab.bridge_state
+    assert _rekey(KEYS.health("sim"), KEYS, lab) == lab.health("sim")
+    assert _rekey(Keys("other").bridge_state, KEYS, lab) == Keys("other").bridge_state
+    assert _rekey(KEYS.bridge_state, KEYS, None) == KEYS.bridge_state
