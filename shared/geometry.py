@@ -51,8 +51,9 @@ class Mesh:
         """An ``open3d.geometry.TriangleMesh`` (imported lazily: services that never mesh skip Open3D)."""
         import open3d as o3d
 
-        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.asarray(self.vertices, np.float64)),
-                                      o3d.utility.Vector3iVector(np.asarray(self.triangles, np.int32)))
+        # Open3D's vectors need writeable arrays (a received mesh is a read-only view): copy
+        m = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(np.array(self.vertices, np.float64)),
+                                      o3d.utility.Vector3iVector(np.array(self.triangles, np.int32)))
         return m
 
     def to_message(self):
@@ -65,8 +66,8 @@ class Mesh:
 
     @classmethod
     def from_message(cls, msg) -> "Mesh":
-        return cls(np.asarray(msg.vertices.to_numpy(), np.float64),
-                   np.asarray(msg.triangles.to_numpy(), np.int32), msg.name)
+        # copies: the received arrays are read-only views on the payload
+        return cls(np.array(msg.vertices.to_numpy(), np.float64), np.array(msg.triangles.to_numpy(), np.int32), msg.name)
 
 
 def detect_scale(extent: float, units: Units = "auto", *, what: str = "geometry") -> float:

@@ -320,7 +320,13 @@ class JobStatusQuery(Message, tag="status"):
     job_id: Name = ""
 
 
-JobRequest = Union[JobSubmit, JobCancel, JobStatusQuery]
+class JobResume(Message, tag="resume"):
+    """Continue a crashed or stopped job from its run folder (a path the optimizer service can read)."""
+
+    run_dir: Annotated[str, msgspec.Meta(min_length=1, max_length=4096)]
+
+
+JobRequest = Union[JobSubmit, JobCancel, JobStatusQuery, JobResume]
 
 
 class JobStatus(Message):

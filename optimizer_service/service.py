@@ -1,0 +1,211 @@
+"""``mannequin optimizer``: the job service on ``optimizer/jobs`` (submit, cancel, status, resume).
+
+One job at a time per rig; a second submit is refused with the running job's id. Each job runs in
+its own thread against the rig through a :class:`ServicePlant`, writes its run folder as it goes
+(``optimizer_service.runlog``) and publishes a :class:`JobProgress` per actuation and a final
+:class:`JobResult` on ``optimizer/progress``. Requests are taken from a FIFO channel on the main
+thread, never answered inside a Zenoh callback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import signal
+import sys
+import threading
+import uuid
+from pathlib import Path
+
+import zenoh
+
+from shared import messages as msg
+from shared.config import RigConfig, load_rig
+from shared.errors import GeometryError, MannequinError, PayloadError
+from shared.geometry import Mesh, load_mesh
+from shared.keys import Keys
+from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
+from shared.units import now_ns
+
+from .jobs import Job
+from .runlog import JobSpec, RunFolder
+from .service_plant import REQUIRED_SERVICES, ServicePlant, services_missing
+
+SERVICE = "optimizer"
+
+
+def new_job_id() -> str:
+    return f"job-{now_ns() // 1_000_000_000}-{uuid.uuid4().hex[:6]}"
+
+
+class OptimizerService:
+    """The Zenoh face of the jobs; ``serve(stop)`` answers requests until ``stop`` is set."""
+
+    def __init__(self, rig: RigConfig, ss: ServiceSession, run_root: Path):
+        self.rig, self.ss, self.keys = rig, ss, ss.keys
+        self.run_root = run_root
+        s = ss.session
+        self.jobs_q = ss.track(s.declare_queryable(self.keys.optimizer_jobs))
+        self.status_q = ss.track(s.declare_queryable(self.keys.optimizer_status))
+        self.progress = ss.track(s.declare_publisher(self.keys.optimizer_progress,
+                                                     congestion_control=zenoh.CongestionControl.BLOCK))
+        self.events = ss.track(s.declare_publisher(self.keys.optimizer_events))
+        self.job: Job | None = None
+        self.thread: threading.Thread | None = None
+        self.rejected = 0
+
+    # -- requests -----------------------------------------------------------------------------------
+    def serve(self, stop: threading.Event) -> None:
+        while not stop.is_set():
+            query = self.jobs_q.try_recv()
+            if query is None:
+                q = self.status_q.try_recv()
+                if q is not None:
+                    with q:
+                        q.reply(self.keys.optimizer_status, msg.encode(self.status()))
+                    continue
+                stop.wait(0.02)
+                continue
+            with query:
+                try:
+                    reply = self.handle(query.payload.to_bytes() if query.payload is not None else b"")
+                except Exception as exc:  # a bug in one request must not take the service down
+                    reply = self._refuse(f"internal error: {type(exc).__name__}: {exc}")
+                query.reply(self.keys.optimizer_jobs, msg.encode(reply))
+        if self.job is not None and self.thread is not None and self.thread.is_alive():
+            self.job.cancel()
+            self.thread.join(30)
+
+    def handle(self, payload: bytes) -> msg.JobReply:
+        try:
+            request = msg.decode(payload, msg.JobRequest)
+        except PayloadError as exc:
+            return self._refuse(str(exc))
+        match request:
+            case msg.JobSubmit():
+                return self.submit(request)
+            case msg.JobResume():
+                return self.resume(request)
+            case msg.JobCancel(job_id=job_id):
+                if self.job is None or (job_id and job_id != self.job.spec.job_id):
+                    return self._refuse(f"no job {job_id or '(current)'} to cancel")
+                self.job.cancel()
+                return msg.JobReply(ok=True, job=self.job.status())
+            case msg.JobStatusQuery(job_id=job_id):
+                if self.job is None or (job_id and job_id != self.job.spec.job_id):
+                    return self._refuse(f"no job {job_id or '(current)'} known to this service")
+                return msg.JobReply(ok=True, job=self.job.status())
+        return self._refuse(f"unhandled request {type(request).__name__}")
+
+    def _refuse(self, reason: str) -> msg.JobReply:
+        self.rejected += 1
+        self.events.put(msg.encode(msg.Event(stamp_ns=now_ns(), service=SERVICE, kind="rejected", code="job_request",
+                                             message=reason, severity="warning")))
+        return msg.JobReply(ok=False, reason=reason)
+
+    def _busy(self) -> str | None:
+        if self.thread is not None and self.thread.is_alive() and self.job is not None:
+            return f"busy: job {self.job.spec.job_id} is {self.job.state} (one job at a time per rig)"
+        missing = services_missing(self.ss.session, self.keys, REQUIRED_SERVICES)
+        if missing:
+            return f"service(s) not present: {', '.join(missing)}"
+        return None
+
+    def submit(self, req: msg.JobSubmit) -> msg.JobReply:
+        if (why := self._busy()) is not None:
+            return self._refuse(why)
+        try:
+            if req.target is not None:
+                target = Mesh.from_message(req.target)
+            else:
+                target = load_mesh(req.target_path)
+        except (GeometryError, OSError) as exc:
+            return self._refuse(f"target: {exc}")
+        if req.initial_kpa is not None:
+            try:
+                self.rig.check_pressures(req.initial_kpa, what="initial actuation")
+            except ValueError as exc:
+                return self._refuse(str(exc))
+        spec = JobSpec(job_id=new_job_id(), target_name=req.target_name or target.name or "target",
+                       solver=req.solver, options=dict(req.options), initial_kpa=req.initial_kpa,
+                       max_steps=req.max_steps, pose_mode=req.pose_mode, seed=req.seed, created_ns=now_ns())
+        try:
+            run = RunFolder.create(self.run_root, spec, self.rig, target)
+            return self._start(spec, target, run, resume=False)
+        except (MannequinError, OSError) as exc:
+            return self._refuse(f"cannot start the job: {exc}")
+
+    def resume(self, req: msg.JobResume) -> msg.JobReply:
+        if (why := self._busy()) is not None:
+            return self._refuse(why)
+        try:
+            run = RunFolder(req.run_dir)
+            spec = run.spec()
+            if run.result() is not None and run.result().get("state") == "done":
+                return self._refuse(f"{req.run_dir}: the job already finished (result.json says done)")
+            return self._start(spec, run.target(), run, resume=True)
+        except (MannequinError, OSError) as exc:
+            return self._refuse(f"cannot resume {req.run_dir}: {exc}")
+
+    def _start(self, spec: JobSpec, target: Mesh, run: RunFolder, *, resume: bool) -> msg.JobReply:
+        holder: dict = {}
+        plant = ServicePlant(self.rig, self.ss.session, on_wait=lambda why: holder["job"].note(why) if why else None,
+                             should_stop=lambda: holder["job"]._cancel.is_set())
+        job = Job(self.rig, spec, target, run, plant, on_progress=lambda p: self.progress.put(msg.encode(p)))
+        holder["job"] = job
+        if resume:
+            job.resume()  # replays the log: no actuation is repeated
+        self.job = job
+        self.thread = threading.Thread(target=self._run, args=(job, plant), name=f"job-{spec.job_id}", daemon=True)
+        self.thread.start()
+        return msg.JobReply(ok=True, job=job.status())
+
+    def _run(self, job: Job, plant: ServicePlant) -> None:
+        try:
+            result = job.run()
+        except Exception as exc:  # a bug must not leave the job 'running' forever: record and report it
+            job.state = "failed"
+            job.message = f"internal error: {type(exc).__name__}: {exc}"
+            result = msg.JobResult(job_id=job.spec.job_id, state="failed", solver=job.spec.solver,
+                                   actuations=len(job.solver.history), steps=job.solver.steps, reason=job.message,
+                                   run_dir=str(job.run_folder.path))
+        finally:
+            plant.close()
+        self.progress.put(msg.encode(result))
+        print(f"mannequin optimizer: job {job.spec.job_id} {result.state} after {result.actuations} actuations"
+              f"{': ' + result.reason if result.reason else ''}", flush=True)
+
+    def status(self) -> msg.ServiceStatus:
+        info = {"run_root": str(self.run_root), "rejected": self.rejected}
+        if self.job is not None:
+            info["job"] = msg.to_builtins(self.job.status())
+        return msg.ServiceStatus(service=SERVICE, rig=self.rig.name, stamp_ns=now_ns(), info=info)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mannequin optimizer", description=__doc__)
+    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--runs", metavar="DIR", help="where run folders go (default [jobs].run_dir of the rig)")
+    add_zenoh_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        rig = load_rig(args.rig)
+        run_root = Path(args.runs) if args.runs else rig.resolve(rig.jobs.run_dir)
+        run_root.mkdir(parents=True, exist_ok=True)
+        ss = ServiceSession(SERVICE, Keys(rig.name), zenoh_config_from_args(args, rig))
+        service = OptimizerService(rig, ss, run_root.resolve())
+    except (MannequinError, OSError) as exc:
+        print(f"mannequin optimizer: {exc}", file=sys.stderr)
+        return 1
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    print(f"mannequin optimizer: ready, rig {rig.name!r}, run folders in {run_root}", flush=True)
+    try:
+        service.serve(stop)
+    finally:
+        ss.close()
+    return 0

@@ -1,0 +1,64 @@
+"""A local stack for end-to-end tests: sim, bridge, scanner and optimizer as separate processes."""
+
+from __future__ import annotations
+
+import signal
+from pathlib import Path
+
+from shared.config import RIGS_DIR
+from shared.geometry import bodies_dir
+from tests.support import Proc, mannequin
+
+SERVICES = ("sim", "bridge", "scanner", "optimizer")
+
+
+def write_test_rig(folder: Path, *, skin_time_scale: float = 8.0) -> Path:
+    """The default virtual rig with a faster skin lag, its own pty link and run folder under ``folder``.
+
+    Only the skin's settling lag is sped up (the pneumatics and the PID run at real time, so the
+    bridge behaves as tuned); the scanner, the optimizer and all Zenoh traffic are unchanged.
+    """
+    text = (RIGS_DIR / "sim.toml").read_text()
+    bodies = bodies_dir()
+    text = text.replace('port = "/tmp/mannequin-sim/tty"', f'port = "{folder / "tty"}"')
+    text = text.replace("[simulation]\n", "[simulation]\n"
+                        f'core_full_mesh = "{bodies / "mannequin_base_full.ply"}"\n'
+                        f'core_roi_mesh = "{bodies / "mannequin_base_roi.ply"}"\n')
+    text = text.replace("time_scale = 1.0", f"time_scale = {skin_time_scale}")
+    text += (f'\n[jobs]\nrun_dir = "{folder / "runs"}"\nshape_interval_s = 0.3\ncapture_frames = 2\n'
+             "pause_timeout_s = 90.0\n")
+    path = folder / "rig.toml"
+    path.write_text(text)
+    return path
+
+
+class LocalStack:
+    """Start, kill and restart the services of one rig file against one router endpoint."""
+
+    def __init__(self, rig_path: Path, endpoint: str, log_dir: Path):
+        self.rig_path, self.endpoint, self.log_dir = rig_path, endpoint, log_dir
+        self.procs: dict[str, Proc] = {}
+        self.starts: dict[str, int] = {}
+
+    def start(self, name: str, timeout_s: float = 90.0) -> Proc:
+        n = self.starts.get(name, 0) + 1
+        self.starts[name] = n
+        proc = Proc(mannequin(name, "--rig", str(self.rig_path), "--connect", self.endpoint),
+                    f"{name}-{n}", self.log_dir)
+        self.procs[name] = proc
+        proc.wait_for(rf"mannequin {name}: ready", timeout_s)
+        return proc
+
+    def start_all(self) -> "LocalStack":
+        for name in SERVICES:
+            self.start(name)
+        return self
+
+    def kill(self, name: str) -> None:
+        """SIGKILL, as a crash would: no clean-up runs in the process."""
+        proc = self.procs.pop(name)
+        proc.signal(signal.SIGKILL)
+        proc.popen.wait(10)
+
+    def stop_all(self) -> dict[str, int]:
+        return {name: proc.stop() for name, proc in reversed(list(self.procs.items()))}

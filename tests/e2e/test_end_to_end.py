@@ -1,0 +1,184 @@
+"""The whole system over Zenoh: sim, bridge, scanner and optimizer as separate processes on localhost.
+
+optimizer → bridge → (emulated) microcontroller behind a pty → skin model → virtual scanner →
+optimizer, every hop a Zenoh message between processes. Only the skin's settling lag runs faster
+than real time (tests/e2e/stack.py says how).
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import pytest
+import zenoh
+
+from optimizer_service.client import resolve_target
+from optimizer_service.runlog import RunFolder
+from shared import messages as msg
+from shared.config import ZenohConfig, load_rig
+from shared.geometry import load_mesh
+from shared.keys import Keys
+from shared.session import make_zenoh_config, open_session
+from tests.e2e.stack import LocalStack, write_test_rig
+from tests.support import Proc, free_tcp_port, mannequin, wait_until
+
+pytestmark = pytest.mark.slow
+TARGET = "dev_01"
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("stack")
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    router = Proc(mannequin("router", "--listen", endpoint), "router", folder)
+    router.wait_for("mannequin router: ready", 20)
+    s = LocalStack(write_test_rig(folder), endpoint, folder)
+    try:
+        s.start_all()
+        yield s
+    finally:
+        codes = s.stop_all()
+        router.stop()
+    assert all(code == 0 for code in codes.values()), f"services did not exit cleanly: {codes}"
+
+
+@pytest.fixture(scope="module")
+def client(stack):
+    session = open_session(make_zenoh_config(ZenohConfig(connect=[stack.endpoint])))
+    yield session
+    session.close()
+
+
+@pytest.fixture(scope="module")
+def keys(stack):
+    return Keys(load_rig(stack.rig_path).name)
+
+
+class Progress:
+    """Collects optimizer/progress messages of one job (decoded on our thread, not in a callback)."""
+
+    def __init__(self, session: zenoh.Session, keys: Keys):
+        self.sub = session.declare_subscriber(keys.optimizer_progress)
+        self.items: list = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._pump, daemon=True)
+        self._thread.start()
+
+    def _pump(self):
+        while not self._stop.is_set():
+            sample = self.sub.try_recv()
+            if sample is None:
+                time.sleep(0.02)
+                continue
+            self.items.append(msg.decode(sample.payload.to_bytes(), msg.OptimizerUpdate))
+
+    def of(self, job_id: str) -> list:
+        return [x for x in list(self.items) if x.job_id == job_id]
+
+    def actuations(self, job_id: str) -> int:
+        return sum(isinstance(x, msg.JobProgress) for x in self.of(job_id))
+
+    def result(self, job_id: str):
+        return next((x for x in self.of(job_id) if isinstance(x, msg.JobResult)), None)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(5)
+        self.sub.undeclare()
+
+
+def ask(session, keys, request, timeout_s: float = 30.0) -> msg.JobReply:
+    replies = list(session.get(keys.optimizer_jobs, payload=msg.encode(request), timeout=timeout_s))
+    assert replies and replies[0].ok is not None, "no reply from the optimizer"
+    return msg.decode(replies[0].ok.payload.to_bytes(), msg.JobReply)
+
+
+def submit(session, keys, **kw) -> msg.JobReply:
+    mesh = load_mesh(resolve_target(TARGET))
+    return ask(session, keys, msg.JobSubmit(target=mesh.to_message(), target_name=TARGET, **kw))
+
+
+@pytest.fixture
+def progress(client, keys):
+    p = Progress(client, keys)
+    yield p
+    p.close()
+
+
+def test_a_job_drives_the_rig_towards_the_target(stack, client, keys, progress):
+    reply = submit(client, keys, max_steps=2)
+    assert reply.ok, reply.reason
+    job_id = reply.job.job_id
+    # a second submit while the first runs is refused with a reason
+    second = submit(client, keys, max_steps=1)
+    assert not second.ok and "busy" in second.reason and job_id in second.reason
+    res = wait_until(lambda: progress.result(job_id), 400, "the job's result")
+    assert res.state == "done", res.reason
+    steps = [p for p in progress.of(job_id) if isinstance(p, msg.JobProgress)]
+    assert len(steps) == res.actuations > 5
+    assert res.D < steps[0].D and res.mean_err_mm < steps[0].mean_err_mm  # the rig moved towards the target
+    assert np.any(np.asarray(res.a_opt_kpa) > 0.5)
+    rig = load_rig(stack.rig_path)
+    assert all(rig.min_kpa()[i] <= a <= rig.max_kpa()[i] for p in steps for i, a in enumerate(p.a_kpa))
+    run = RunFolder(res.run_dir)
+    assert len(run.actuations()) == res.actuations and run.result()["state"] == "done"
+    pytest.e2e_mean_err_mm = res.mean_err_mm  # for the in-process comparison below
+
+
+def test_kill_9_mid_job_then_resume_repeats_no_finished_actuation(stack, client, keys, progress):
+    reply = submit(client, keys, max_steps=1)
+    assert reply.ok, reply.reason
+    job_id = reply.job.job_id
+    wait_until(lambda: progress.actuations(job_id) >= 3, 200, "three actuations")
+    stack.kill("optimizer")
+    run = RunFolder(reply.job.run_dir)
+    logged = len(run.actuations())
+    assert logged >= 3 and run.result() is None  # a complete record up to the last actuation
+
+    stack.start("optimizer")
+    resumed = ask(client, keys, msg.JobResume(run_dir=str(run.path)))
+    assert resumed.ok, resumed.reason
+    res = wait_until(lambda: progress.result(job_id), 300, "the resumed job's result")
+    assert res.state == "done", res.reason
+    done = RunFolder(run.path)
+    lines = done.actuations()  # numbered 1..n without gaps or repeats (the reader checks)
+    assert len(lines) == res.actuations and res.actuations > logged
+    assert done.result()["replayed_actuations"] == logged
+    # the actuations after the crash were new ones: progress after the restart starts at logged + 1
+    after = [p.actuation for p in progress.of(job_id) if isinstance(p, msg.JobProgress)][-(res.actuations - logged):]
+    assert after == list(range(logged + 1, res.actuations + 1))
+
+
+def test_scanner_restart_pauses_the_job_which_then_continues(stack, client, keys, progress):
+    reply = submit(client, keys, max_steps=1)
+    assert reply.ok, reply.reason
+    job_id = reply.job.job_id
+    wait_until(lambda: progress.actuations(job_id) >= 2, 200, "two actuations")
+    stack.kill("scanner")
+    wait_until(lambda: "scanner" in ask(client, keys, msg.JobStatusQuery(job_id=job_id)).job.message, 60,
+               "the job to report that it waits for the scanner")
+    assert progress.result(job_id) is None  # paused, not failed
+    stack.start("scanner")
+    res = wait_until(lambda: progress.result(job_id), 300, "the job's result after the scanner came back")
+    assert res.state == "done", res.reason
+
+
+def test_estop_mid_job_fails_it_safely_and_absent_services_are_named(stack, client, keys, progress):
+    reply = submit(client, keys, max_steps=2)
+    assert reply.ok, reply.reason
+    job_id = reply.job.job_id
+    wait_until(lambda: progress.actuations(job_id) >= 2, 200, "two actuations")
+    client.put(keys.bridge_estop, msg.encode(msg.EstopRequest(action="engage", source="test", reason="hand in rig")))
+    res = wait_until(lambda: progress.result(job_id), 120, "the job to end after the estop")
+    assert res.state == "failed" and "estop" in res.reason, res.reason
+    replies = list(client.get(keys.bridge_estop, payload=msg.encode(msg.EstopRequest(action="reset", source="test")),
+                              timeout=10))
+    assert not msg.decode(replies[0].ok.payload.to_bytes(), msg.EstopReply).engaged
+
+    stack.kill("scanner")
+    refused = wait_until(lambda: (r := submit(client, keys, max_steps=1)) and not r.ok and "scanner" in r.reason
+                         and r, 30, "a submit refused because the scanner is absent")
+    assert "not present" in refused.reason
+    stack.start("scanner")
