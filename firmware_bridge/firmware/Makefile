@@ -18,7 +18,7 @@ WARN := -std=c11 -Wall -Wextra -Werror -Wshadow -Wstrict-prototypes -Wmissing-pr
 CORE_WARN := $(WARN) -pedantic -Wconversion -Wsign-conversion
 SAN := -fsanitize=address,undefined -fno-sanitize-recover=all -fno-omit-frame-pointer
 OPT ?= -O1 -g
-HOST_DEFS := -D_DEFAULT_SOURCE -D_XOPEN_SOURCE=700
+HOST_DEFS := -D_GNU_SOURCE
 
 CORE_SRC := core/fw_crc16.c core/fw_cobs.c core/fw_proto.c core/fw_core.c
 CORE_HDR := $(wildcard core/*.h)
@@ -72,8 +72,9 @@ $(BUILD)/mannequin-fw-host: $(HOST_SRC) $(REL_CORE) $(wildcard hal/host/*.h) $(C
 	$(CC) $(WARN) $(HOST_DEFS) -O2 -g $(INC) $(HOST_SRC) $(REL_CORE) -lm -o $@
 $(BUILD)/mannequin-fw-host-san: $(HOST_SRC) $(SAN_CORE) $(wildcard hal/host/*.h) $(CORE_HDR)
 	$(CC) $(WARN) $(HOST_DEFS) $(OPT) $(SAN) $(INC) $(HOST_SRC) $(SAN_CORE) -lm -o $@
-$(BUILD)/fw-codec: tests/codec_tool.c tests/fw_text.c $(SAN_CORE) $(CORE_HDR)
-	$(CC) $(WARN) $(OPT) $(SAN) $(INC) tests/codec_tool.c tests/fw_text.c $(SAN_CORE) -o $@
+CODEC_OBJ := $(filter-out %/fw_core.o,$(SAN_CORE))
+$(BUILD)/fw-codec: tests/codec_tool.c tests/fw_text.c $(CODEC_OBJ) $(CORE_HDR)
+	$(CC) $(WARN) $(OPT) $(SAN) $(INC) tests/codec_tool.c tests/fw_text.c $(CODEC_OBJ) -o $@
 
 host: $(BUILD)/mannequin-fw-host
 host-san: $(BUILD)/mannequin-fw-host-san

@@ -1,6 +1,7 @@
 /* The scripted HAL. */
 #include "hal_fake.h"
 
+#include <stddef.h>
 #include <stdint.h>
 #include <string.h>
 
@@ -11,7 +12,9 @@ static fw_decoder_t host_rx;
 
 void fake_reset(void)
 {
-    memset(&fake, 0, sizeof fake);
+    /* the scalars and per-channel state; the byte buffers need no clearing (cheap for the fuzzer) */
+    memset(&fake, 0, offsetof(fake_hal_t, rx));
+    fake.rx_len = fake.rx_pos = fake.reads = fake.max_read = fake.tx_len = 0;
     for (int i = 0; i < FAKE_CHANNELS; i++) {
         fake.adc[i] = 410;
         fake.position[i] = 13107;
