@@ -124,10 +124,12 @@ class VirtualSource:
                 self._mesh_seq = surface.seq
                 self._mesh = (surface.mesh.vertices.to_numpy(), surface.mesh.triangles.to_numpy(), surface.stamp_ns)
                 last_new = time.monotonic()
-            if self._mesh is None or time.monotonic() - last_new > self.cfg.stall_s:
+            if time.monotonic() - last_new > self.cfg.stall_s:
                 what = "no surface" if self._mesh is None else "no new surface"
                 raise SourceError(f"virtual: {what} on sim/surface for {self.cfg.stall_s:g} s "
                                   f"(is `mannequin sim` running?)")
+            if self._mesh is None:
+                continue  # still waiting for the first surface
             v, t, stamp_ns = self._mesh
             yield RawFrame(self.scanner.scan(v, t), stamp_ns, f"surface {self._mesh_seq}")
 

@@ -92,7 +92,9 @@ def test_virtual_source_end_to_end(router, session, tmp_path):
                         r"mannequin scanner: ready")
         procs.append(scanner)
         # no surface yet: reported on events and in status, and the service keeps answering
-        wait_until(lambda: events.find("source_failed", "no surface"), 15, "a 'no surface' event")
+        wait_until(lambda: len(events.find("source_failed", "no surface")) >= 2, 15, "two 'no surface' events")
+        fails = events.find("source_failed", "no surface")
+        assert (fails[1].stamp_ns - fails[0].stamp_ns) / 1e9 >= 1.0  # each attempt waits stall_s for a surface
         st = client.status(session, keys)
         assert st.info["source"] == "virtual" and st.info["frames"] == 0 and "no surface" in st.info["last_error"]
 
