@@ -52,6 +52,18 @@ class Target:
         n /= np.maximum(np.linalg.norm(n, axis=1, keepdims=True), 1e-12)
         return c, n
 
+    def covers(self, xy_m: np.ndarray, pose: np.ndarray) -> np.ndarray:
+        """(n,) bool: a ray along -z through (x, y) of the mannequin frame hits the target placed at ``pose``."""
+        import open3d as o3d
+
+        xy = np.asarray(xy_m, np.float64)
+        origins = np.column_stack((xy, np.full(len(xy), 2.0)))
+        inv = invert_transform(pose)
+        o = transform_points(inv, origins)
+        d = transform_normals(inv, np.tile([0.0, 0.0, -1.0], (len(xy), 1)))
+        rays = o3d.core.Tensor(np.hstack((o, d)).astype(np.float32))
+        return np.isfinite(self._scene.cast_rays(rays)["t_hit"].numpy())
+
     def closest_posed(self, points_m: np.ndarray, pose: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Closest points and normals on the target placed at ``pose`` (target frame → mannequin frame)."""
         q = transform_points(invert_transform(pose), points_m)
@@ -93,39 +105,60 @@ class Evaluation:
     eta: np.ndarray  # (n,) 1 - n(p)·n(c)
     closest_m: np.ndarray  # (n, 3)
     pose: np.ndarray  # (4, 4) target → mannequin
+    mask: np.ndarray  # (n,) bool: samples that count (over the target)
 
     @property
     def mean_err_mm(self) -> float:
-        return float(self.err_m.mean() * 1000.0)
+        return float(self.err_m[self.mask].mean() * 1000.0)
 
     @property
     def max_err_mm(self) -> float:
-        return float(self.err_m.max() * 1000.0)
+        return float(self.err_m[self.mask].max() * 1000.0)
 
     def eta_histogram(self, bins: np.ndarray = ETA_BINS) -> tuple[np.ndarray, np.ndarray]:
         """Counts of the normal deviation η per bin (bin edges returned beside them)."""
-        counts, edges = np.histogram(self.eta, bins=bins)
+        counts, edges = np.histogram(self.eta[self.mask], bins=bins)
         return counts, edges
 
 
 class Objective:
     """Evaluates samples against a target: D, d, errors (pure; the target scene is built once)."""
 
-    def __init__(self, target: Target, chambers: list[Chamber], grid_uv: np.ndarray, normal_weight: float) -> None:
+    def __init__(self, target: Target, chambers: list[Chamber], grid_uv: np.ndarray, normal_weight: float,
+                 grid_xy_m: np.ndarray | None = None) -> None:
         self.target = target
+        self.grid_xy_m = grid_xy_m  # (x, y) of the grid: lets restrict_to_target find samples off the target
         self.normal_weight = float(normal_weight)
+        self.grid_uv = np.asarray(grid_uv, np.float64)
         self.weights = region_weights(grid_uv, chambers)  # fixed grid → fixed region membership
+        self.mask = np.ones(len(grid_uv), dtype=bool)
 
     @property
     def k(self) -> int:
         return self.weights.shape[1]
+
+    def restrict_to_target(self, pose: np.ndarray, min_share: float = 0.3) -> np.ndarray:
+        """Count only samples whose (x, y) lies over the target (the rig's RoI is a rectangle, a body
+        is not: at the waist the rectangle reaches past the flanks, onto arms or background).
+
+        Fixed for a whole solve so that D stays comparable; returns the mask (all samples without a grid).
+        """
+        if self.grid_xy_m is None:
+            return self.mask
+        mask = self.target.covers(self.grid_xy_m, pose)
+        if mask.mean() < min_share:
+            raise ValueError(f"only {mask.sum()} of {len(mask)} samples lie over the target: is it in the "
+                             "mannequin frame (metres, +Y up, +Z towards the scanner)?")
+        self.mask = mask
+        return mask
 
     def evaluate(self, points_m: np.ndarray, normals: np.ndarray, pose: np.ndarray) -> Evaluation:
         c, nc = self.target.closest_posed(points_m, pose)
         diff = points_m - c
         sq = np.einsum("ij,ij->i", diff, diff)
         dn = normals - nc
-        per_point = sq + self.normal_weight * np.einsum("ij,ij->i", dn, dn)
+        per_point = (sq + self.normal_weight * np.einsum("ij,ij->i", dn, dn)) * self.mask
         d = self.weights.T @ per_point
         return Evaluation(D=float(per_point.sum()), d=d, err_m=np.sqrt(sq),
-                          eta=1.0 - np.einsum("ij,ij->i", normals, nc), closest_m=c, pose=np.array(pose, float))
+                          eta=1.0 - np.einsum("ij,ij->i", normals, nc), closest_m=c, pose=np.array(pose, float),
+                          mask=self.mask.copy())

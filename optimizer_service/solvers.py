@@ -45,7 +45,7 @@ class SolverOptions:
     cond_max: float = 1e6
     line_step_kpa: float = 4.0  # first line-search step (largest pressure change), then adapted
     min_step_kpa: float = 0.125  # the line search gives up below this
-    response_min_mm: float = 0.3  # a probe that moves its region's samples less than this saw no response
+    response_min_mm: float = 1.0  # a probe moving its region's samples less than this saw no response
     incremental_step: float = 1.0  # baseline step, in units of Δ
     icp: bool = True  # re-estimate the pose before every GDS step (ablation: False)
     broyden: bool = True  # hybrid only (ablation)
@@ -178,14 +178,19 @@ class Solver:
             self.reason = self.reason or f"actuation budget of {self.options.max_actuations} used"
 
     # ---- helpers for the step machines -------------------------------------------------------------
-    def _measure(self, a_kpa: np.ndarray, kind: str):
-        """Generator: ask for ``a_kpa``, evaluate what comes back under the current pose, keep the record."""
+    def _measure(self, a_kpa: np.ndarray, kind: str, before_evaluation: Callable | None = None):
+        """Generator: ask for ``a_kpa``, evaluate what comes back under the current pose, keep the record.
+
+        ``before_evaluation(obs)`` runs first (the initial alignment needs the first scan).
+        """
         a = np.asarray(a_kpa, np.float64)
         if np.any(a < self.lo) or np.any(a > self.hi) or not np.all(np.isfinite(a)):
             raise LimitError(f"solver {self.name} produced a trial outside the limits: {a.tolist()}")
         if self.options.max_actuations and len(self.history) >= self.options.max_actuations:
             raise _Budget
         obs = yield Trial(a.copy(), kind, self.steps)
+        if before_evaluation is not None:
+            before_evaluation(obs)
         ev = self.objective.evaluate(obs.points_m, obs.normals, self.pose.pose)
         rec = Record(actuation=len(self.history) + 1, step=self.steps, kind=kind, a_kpa=a.copy(), obs=obs,
                      D=ev.D, d=ev.d, mean_err_mm=ev.mean_err_mm, max_err_mm=ev.max_err_mm, pose=self.pose.pose.copy())
@@ -201,14 +206,17 @@ class Solver:
 
     def _start(self):
         """Generator: measure the initial point and align the target to it."""
-        rec = yield from self._measure(self.a0, "base")
-        if self.options.align != "given":
-            self.pose.coarse_align(rec.obs.points_m, rule=self.options.align)
+        def align(obs: Observation) -> None:
+            if self.options.align != "given":
+                self.pose.coarse_align(obs.points_m, rule=self.options.align)
+            self.objective.restrict_to_target(self.pose.pose)
+
+        rec = yield from self._measure(self.a0, "base", before_evaluation=align)
         self._accept(rec)
 
     def _repose(self) -> None:
         if self.options.icp and self.pose.mode != "fixed":
-            self.pose.update(self.base.obs.points_m)
+            self.pose.update(self.base.obs.points_m[self.objective.mask])
             self._accept(self.base)
 
     def _responded(self, base: Record, probe: Record, chamber: int) -> bool:
@@ -505,3 +513,24 @@ def replay(solver: Solver, log: Iterable[tuple[np.ndarray, Observation]], atol_k
         solver.tell(obs)
         n += 1
     return n
+
+
+def setup_solver(rig, target_mesh, *, solver: str | None = None, pose_mode: str | None = None,
+                 initial_kpa=None, **overrides) -> tuple[Solver, Sampler]:
+    """Everything a solve needs from a rig and a target mesh: (solver, sampler), defaults from ``rig.optimizer``.
+
+    ``overrides`` are :class:`SolverOptions` fields (``None`` keeps the rig's value).
+    """
+    from optimizer_service.objective import Target
+
+    cfg = rig.optimizer
+    name = solver or cfg.solver
+    sampler = Sampler(rig.roi)
+    target = Target(target_mesh)
+    objective = Objective(target, rig.chambers, sampler.grid_uv, cfg.normal_weight,
+                          grid_xy_m=rig.roi.from_uv(sampler.grid_uv))
+    pose = PoseEstimator.for_target(target, mode=pose_mode or cfg.pose_mode, bound_deg=cfg.pose_bound_deg,
+                                    bound_mm=cfg.pose_bound_mm)
+    a0 = np.zeros(rig.k) if initial_kpa is None else np.asarray(initial_kpa, np.float64)
+    options = SolverOptions.from_config(cfg, **overrides)
+    return make_solver(name, objective, pose, rig.min_kpa(), rig.max_kpa(), a0, options), sampler

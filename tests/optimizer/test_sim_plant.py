@@ -1,0 +1,90 @@
+"""SimPlant (skin model + virtual scanner + the rig's cloud processing, in-process) and plant loading.
+
+A coarse skin (400 nodes) and a 160 × 200 px scanner keep an actuation near 50 ms.
+"""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import pytest
+
+from optimizer_service.objective import Target
+from optimizer_service.plant import LimitError, PlantError, load_plant
+from optimizer_service.sim_plant import SimPlant
+from optimizer_service.solvers import observe, run, setup_solver
+from shared.config import load_rig
+from shared.geometry import Mesh, load_mesh
+from tests.optimizer.analytic import AnalyticPlant
+
+A_TRUE = np.array([6.3, 4.6, 7.4, 5.7])
+
+
+@pytest.fixture(scope="module")
+def sim():
+    rig = load_rig()
+    virtual = msgspec.structs.replace(rig.scanner.virtual, width_px=160, height_px=200)
+    rig = msgspec.structs.replace(rig, scanner=msgspec.structs.replace(rig.scanner, virtual=virtual))
+    plant = SimPlant(rig, nodes=400, seed=7)
+    v, t = plant.skin_mesh(A_TRUE)
+    return rig, plant, Mesh(v.copy(), t.astype(np.int32), "sim_truth")
+
+
+@pytest.mark.parametrize("name, tol_kpa", [("hybrid", 0.6), ("gds", 0.6), ("incremental", 1.0)])
+def test_recovers_the_pressures_that_made_the_target(sim, name, tol_kpa):
+    rig, plant, truth = sim
+    start = plant.actuations
+    trials = []
+    solver, sampler = setup_solver(rig, truth, solver=name, pose_mode="fixed")
+    res = run(solver, plant, sampler, on_record=lambda r: trials.append(r.a_kpa))
+    assert plant.actuations - start == res.actuations == len(trials)
+    assert np.all(np.array(trials) >= rig.min_kpa()) and np.all(np.array(trials) <= rig.max_kpa())
+    assert res.D < 0.02 * res.history[0].D
+    assert np.abs(res.a_opt_kpa - A_TRUE).max() < tol_kpa, (res.a_opt_kpa, res.reason)
+    assert res.mean_err_mm < 1.0
+    # the zero-pressure skin is flat to the probe (pre-tension): the solver went through it
+    assert res.history[0].a_kpa.max() == 0.0 and res.actuations > rig.k + 2
+
+
+def test_scan_is_in_the_mannequin_frame_on_the_skin(sim):
+    rig, plant, truth = sim
+    m = plant.actuate(A_TRUE)
+    c, _ = Target(truth).closest(m.points_m)
+    dist_mm = np.linalg.norm(m.points_m - c, axis=1) * 1000
+    uv = rig.roi.to_uv(m.points_m)
+    inside = np.all((uv > 0.2) & (uv < 0.8), axis=1)
+    assert inside.sum() > 1000
+    assert np.median(dist_mm[inside]) < 0.5  # depth noise 0.2 mm; outliers and the core elsewhere
+    np.testing.assert_array_equal(m.pressure_kpa, A_TRUE)
+    s = observe(setup_solver(rig, truth, pose_mode="fixed")[1], m)
+    assert s.points_m.shape == (13 * 25, 3)
+
+
+def test_out_of_limit_actuation_is_rejected_and_the_plant_keeps_working(sim):
+    rig, plant, _ = sim
+    n = plant.actuations
+    with pytest.raises(LimitError, match="chamber 'chest'.*outside its limits"):
+        plant.actuate([rig.max_kpa()[0] + 0.5, 0, 0, 0])
+    with pytest.raises(LimitError, match="4 chambers"):
+        plant.actuate([1.0, 2.0])
+    assert plant.actuations == n
+    assert len(plant.actuate(np.zeros(rig.k)).points_m) > 1000
+    assert plant.actuations == n + 1
+
+
+def test_load_plant_by_name_or_class():
+    rig = load_rig()
+    assert isinstance(load_plant("tests.optimizer.analytic:AnalyticPlant", rig, seed=1), AnalyticPlant)
+    assert isinstance(load_plant("sim", rig, nodes=400), SimPlant)
+    for spec, msg in [("nonsense", "package.module:Class"), ("no_such_pkg.mod:Plant", "cannot import"),
+                      ("tests.optimizer.analytic:Nope", "has no 'Nope'"), ("shared.geometry:Mesh", "triangles")]:
+        with pytest.raises((PlantError, TypeError), match=msg):
+            load_plant(spec, rig)
+
+
+def test_bundled_body_is_a_usable_target():
+    rig = load_rig()
+    from shared.geometry import bodies_dir
+    mesh = load_mesh(bodies_dir() / "dev_01_roi.ply")
+    solver, sampler = setup_solver(rig, mesh, solver="gds")
+    assert solver.objective.target.vertices.shape[0] > 1000
