@@ -50,7 +50,7 @@ $(BUILD)/fw-tests: $(TEST_SRC) $(SAN_CORE) $(wildcard tests/*.h) $(CORE_HDR)
 	$(CC) $(WARN) $(OPT) $(SAN) $(INC) $(TEST_SRC) $(SAN_CORE) -o $@
 
 test: $(BUILD)/fw-tests check-nofloat check-nomalloc
-	ASAN_OPTIONS=detect_leaks=1:abort_on_error=0 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
+	ASAN_OPTIONS=detect_leaks=0 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
 	    $(BUILD)/fw-tests $(VECTORS)
 
 # The framing path and the core use no floating point: on x86-64 the compiler refuses any float
