@@ -107,7 +107,7 @@ class SimService:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    session = emu = None
+    session = emu = world = None
     try:
         rig = load_rig(args.rig)
         if args.time_scale is not None:
@@ -116,7 +116,7 @@ def main(argv: list[str] | None = None) -> int:
             import msgspec
             rig = msgspec.structs.replace(rig, simulation=msgspec.structs.replace(
                 rig.simulation, time_scale=args.time_scale))
-        world = VirtualWorld(rig)
+        world = VirtualWorld(rig, background=True)
         session = ServiceSession("sim", Keys(rig.name), zenoh_config_from_args(args, rig))
         emu = Emulator(rig, link_path=args.link, time_scale=args.emulator_time_scale).start()
         service = SimService(rig, session, emu, world)
@@ -124,6 +124,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mannequin sim: {exc}", file=sys.stderr)
         if emu is not None:
             emu.stop()
+        if world is not None:
+            world.close()
         if session is not None:
             session.close()
         return 1
@@ -136,5 +138,6 @@ def main(argv: list[str] | None = None) -> int:
         service.run(stop)
     finally:
         emu.stop()
+        world.close()
         session.close()
     return 0

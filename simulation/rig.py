@@ -8,14 +8,32 @@ it directly with their own clock.
 
 from __future__ import annotations
 
+import multiprocessing
+from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 
+import msgspec
 import numpy as np
 
 from shared.config import RigConfig
 
 from .skin import SkinSolveError
 from .world import settling_for, skin_model_for
+
+_WORKER_MODEL = None
+
+
+def _worker_init(rig_json: bytes) -> None:
+    global _WORKER_MODEL
+    _WORKER_MODEL = skin_model_for(msgspec.json.decode(rig_json, type=RigConfig))
+
+
+def _worker_solve(pressure_kpa: np.ndarray):
+    try:
+        state = _WORKER_MODEL.solve(pressure_kpa, warm=True)
+    except SkinSolveError as exc:
+        return None, 0.0, str(exc)
+    return state.nodes_m, state.solve_time_s, ""
 
 
 @dataclass(frozen=True)
@@ -30,11 +48,22 @@ class WorldSnapshot:
 
 
 class VirtualWorld:
-    """Skin equilibrium + settling lag of one rig, advanced by the caller."""
+    """Skin equilibrium + settling lag of one rig, advanced by the caller.
 
-    def __init__(self, rig: RigConfig):
+    ``background=True`` solves the equilibrium in a worker process: the rig process also runs the
+    microcontroller emulator, whose reports must keep their period while a solve takes 0.1-0.5 s
+    (in one process the solve starved the emulator's thread and the bridge saw stale reports).
+    Meanwhile the visible shape keeps following the last equilibrium.
+    """
+
+    def __init__(self, rig: RigConfig, *, background: bool = False):
         self.rig = rig
         self.model = skin_model_for(rig)
+        self._pool: ProcessPoolExecutor | None = None
+        self._pending: tuple[Future, np.ndarray] | None = None
+        if background:
+            self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
+                                             initializer=_worker_init, initargs=(msgspec.json.encode(rig),))
         self.settling = settling_for(rig, self.model)
         self.threshold_kpa = rig.simulation.resolve_threshold_kpa
         self._solved_for = np.zeros(rig.k)
@@ -47,7 +76,9 @@ class VirtualWorld:
     def update(self, pressure_kpa: np.ndarray, t_s: float) -> WorldSnapshot:
         """Take the true pressures at monotonic wall time ``t_s``; re-solve if they moved; advance the lag."""
         p = np.clip(np.asarray(pressure_kpa, dtype=np.float64), 0.0, None)  # below atmosphere the skin rests
-        if np.max(np.abs(p - self._solved_for)) > self.threshold_kpa:
+        if self._pool is not None:
+            self._update_background(p)
+        elif np.max(np.abs(p - self._solved_for)) > self.threshold_kpa:
             try:
                 state = self.model.solve(p, warm=True)
             except SkinSolveError as exc:  # keep the last equilibrium; the next change tries again
@@ -62,4 +93,26 @@ class VirtualWorld:
             self.settling.advance_to(t_s)
             self._t_s = t_s
         return WorldSnapshot(self._t_s, self.settling.visible_m.copy(), self.model.triangles,
-                             self._solved_for.copy(), bool(self.settling.settled()))
+                             self._solved_for.copy(), bool(self.settling.settled()) and self._pending is None)
+
+    def _update_background(self, p: np.ndarray) -> None:
+        if self._pending is not None and self._pending[0].done():
+            future, p_solved = self._pending
+            self._pending = None
+            nodes, solve_s, error = future.result()
+            if nodes is None:
+                self.failed_solves += 1
+                self.last_error = error
+            else:
+                self.solves += 1
+                self.last_solve_s = solve_s
+                self._solved_for = p_solved
+                self.settling.set_target(nodes)
+        if self._pending is None and np.max(np.abs(p - self._solved_for)) > self.threshold_kpa:
+            self._pending = (self._pool.submit(_worker_solve, p), p)
+
+    def close(self) -> None:
+        """Stop the worker process, if any."""
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None

@@ -76,3 +76,17 @@ def test_rig_process_publishes_the_surface_and_answers_status(router, tmp_path, 
         proc.signal(signal.SIGTERM)
         assert proc.stop() == 0, proc.output
     assert not link.exists()  # the emulator removes its link on the way out
+
+
+def test_background_solves_give_the_same_world(rig):
+    inline, background = VirtualWorld(rig), VirtualWorld(rig, background=True)
+    try:
+        p = np.array([0.0, 7.0, 3.0, 6.0])
+        inline.update(p, 0.0)
+        background.update(p, 0.0)  # submits the solve; the visible shape stays where it was
+        wait_until(lambda: background.update(p, 0.0) and background.solves == 1, 60, "the background solve")
+        a, b = inline.update(p, 100.0), background.update(p, 100.0)
+        np.testing.assert_allclose(a.vertices_m, b.vertices_m, atol=1e-9)
+        assert b.settled and background.failed_solves == 0
+    finally:
+        background.close()
