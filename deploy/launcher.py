@@ -14,6 +14,7 @@ The same machinery is a library (``Stack``) for ``mannequin demo`` and tests::
 from __future__ import annotations
 
 import argparse
+import functools
 import os
 import re
 import signal
@@ -220,7 +221,8 @@ class Stack:
         self._spawn_thread(self._watch_liveliness, "launcher-liveliness")
         with self._lock:
             for st in self._states.values():
-                self._launch(st)
+                st.state, st.restart_at = "backoff", 0.0  # the supervisor starts them at once
+        # children are started from the supervisor thread only: their parent-death signal is tied to it
         self._spawn_thread(self._supervise, "launcher-supervisor")
         return self
 
@@ -323,7 +325,8 @@ class Stack:
         try:
             popen = subprocess.Popen(list(spec.argv), cwd=self.cwd, env=env, stdin=subprocess.DEVNULL,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     errors="replace", bufsize=1, start_new_session=True)
+                                     errors="replace", bufsize=1, start_new_session=True,
+                                     preexec_fn=functools.partial(_die_with_parent, os.getpid()))
         except OSError as exc:
             self._out.line(spec.name, f"cannot start {spec.argv[0]!r}: {exc.strerror or exc}")
             st.popen, st.pid, st.last_exit = None, None, 127
@@ -409,6 +412,26 @@ class Stack:
                     elif st.state == "backoff" and now >= st.restart_at and not self._stopping.is_set():
                         self._launch(st)
                 self._lock.wait(0.05)
+
+
+_PR_SET_PDEATHSIG = 1
+_prctl = None
+if sys.platform.startswith("linux"):
+    import ctypes
+
+    try:
+        _prctl = ctypes.CDLL(None, use_errno=True).prctl  # resolved now: the child only calls it
+    except (OSError, AttributeError):  # no prctl: children are then only stopped by stop()
+        _prctl = None
+def _die_with_parent(launcher_pid: int) -> None:
+    """In the child before exec: SIGTERM us when the launcher's supervisor thread dies (e.g. SIGKILL).
+
+    Runs between fork and exec, so it does as little as possible: one prctl, one getppid.
+    """
+    if _prctl is not None:
+        _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
+        if os.getppid() != launcher_pid:  # the launcher died before the prctl took effect
+            os._exit(1)
 
 
 def _signal_group(pid: int, sig: int) -> None:

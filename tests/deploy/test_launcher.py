@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import os
 import signal
 import sys
 import threading
@@ -173,3 +174,25 @@ def test_router_port_in_use_is_one_clear_error(router, tmp_path):
     with pytest.raises(MannequinError, match="cannot open a Zenoh session"):
         stack.start()
     assert stack.states()["x"].starts == 0  # nothing was started
+
+
+def test_children_stop_when_the_launcher_is_killed(tmp_path):
+    """SIGKILL gives the launcher no chance to clean up: the children's parent-death signal does it."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    stack_file = tmp_path / "stack.toml"
+    cmd = [PYTHON, *FAKE, "orphan", "--connect", endpoint, "--state", str(tmp_path / "o.jsonl")]
+    stack_file.write_text(f'[[service]]\nname = "orphan"\ncommand = {cmd!r}\n'.replace("'", '"'))
+    up = Proc(mannequin("up", "--stack", str(stack_file), "--endpoint", endpoint, "--log-dir", str(tmp_path / "logs")),
+              "up", tmp_path)
+    pid = None
+    try:
+        up.wait_for(r"mannequin up: ready", 60)
+        pid = starts(tmp_path / "o.jsonl")[0]["pid"]
+        assert pid_alive(pid)
+        up.popen.kill()  # the launcher only
+        up.popen.wait(10)
+        wait_until(lambda: not pid_alive(pid), 20, "the child to stop after its launcher was killed")
+    finally:
+        up.stop()
+        if pid is not None and pid_alive(pid):  # the test failed: do not leave the orphan behind
+            os.killpg(pid, signal.SIGKILL)
