@@ -26,7 +26,7 @@ TEST_SRC := tests/test_main.c tests/unit.c tests/test_codec.c tests/test_core.c 
 HOST_SRC := hal/host/main_host.c hal/host/hal_host.c hal/host/sim.c
 INC := -Icore -Itests -Ihal/host
 
-.PHONY: all test host host-san codec-tool size fuzz fuzz-run check-nofloat check-nomalloc clean
+.PHONY: all test host host-san codec-tool size fuzz fuzz-run check-nofloat check-nomalloc check-small-config clean
 
 all: host codec-tool
 
@@ -49,7 +49,7 @@ $(BUILD)/san/core $(BUILD)/rel/core $(BUILD)/size:
 $(BUILD)/fw-tests: $(TEST_SRC) $(SAN_CORE) $(wildcard tests/*.h) $(CORE_HDR)
 	$(CC) $(WARN) $(OPT) $(SAN) $(INC) $(TEST_SRC) $(SAN_CORE) -o $@
 
-test: $(BUILD)/fw-tests check-nofloat check-nomalloc
+test: $(BUILD)/fw-tests check-nofloat check-nomalloc check-small-config
 	ASAN_OPTIONS=detect_leaks=0 UBSAN_OPTIONS=print_stacktrace=1:halt_on_error=1 \
 	    $(BUILD)/fw-tests $(VECTORS)
 
@@ -60,6 +60,12 @@ check-nofloat: | $(BUILD)/size
 	    for f in $(CORE_SRC); do $(CC) $(CORE_WARN) -O2 -mgeneral-regs-only -Icore -c $$f -o $(BUILD)/size/nofloat.o || exit 1; done; \
 	    echo "check-nofloat: core builds with -mgeneral-regs-only (no floating point)"; \
 	else echo "check-nofloat: skipped (needs x86-64)"; fi
+
+# The core as the Mega 2560 build configures it (platformio.ini) must compile too.
+check-small-config: | $(BUILD)/size
+	@for f in $(CORE_SRC); do $(CC) $(CORE_WARN) -Os -DFW_CORE_MAX_CHANNELS=4 -DFW_MSG_MAX_CHANNELS=8 -DFW_TX_BUFFER=256 \
+	    -Icore -c $$f -o $(BUILD)/size/small.o || exit 1; done
+	@echo "check-small-config: core builds with the Mega 2560 limits"
 
 # No dynamic allocation: the core objects reference no allocator.
 check-nomalloc: $(SIZE_CORE)

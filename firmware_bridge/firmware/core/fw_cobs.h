@@ -6,6 +6,10 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 /* Largest encoding of `n` bytes (no delimiter): one code byte per started block of 254. */
 #define FW_COBS_MAX_ENCODED(n) ((n) + (n) / 254u + 1u)
 
@@ -21,5 +25,9 @@ size_t fw_cobs_encode(const uint8_t *in, size_t len, uint8_t *out, size_t cap);
  * never overtakes the input). False on a 0x00 inside or a block running past the end; `*out_len` is
  * then undefined. An empty input decodes to an empty output (as the Python package does). */
 bool fw_cobs_decode(const uint8_t *in, size_t len, uint8_t *out, size_t *out_len);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif

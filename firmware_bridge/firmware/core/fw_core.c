@@ -5,6 +5,9 @@
 
 #include "fw_hal.h"
 
+_Static_assert(FW_CORE_MAX_CHANNELS <= FW_MSG_MAX_CHANNELS, "a MOTOR_COMMAND must hold every channel");
+_Static_assert(FW_TX_BUFFER >= FW_WIRE_CAP(8u + 6u * FW_CORE_MAX_CHANNELS), "the UART ring must hold a report");
+
 #define RX_CHUNK 32u
 #define RX_CHUNKS_PER_POLL 8u /* at most 256 bytes per poll, so a flood cannot starve the watchdog */
 

@@ -9,6 +9,10 @@
 
 #include "fw_proto.h"
 
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 #define FW_VERSION_MAJOR 0
 #define FW_VERSION_MINOR 1
 #define FW_VERSION_PATCH 0
@@ -76,5 +80,9 @@ void fw_core_receive(fw_core_t *c, uint8_t byte);
 
 /* Status bits of the next SENSOR_REPORT. */
 uint8_t fw_core_status(const fw_core_t *c);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif

@@ -10,6 +10,10 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 /* Free-running microsecond clock; wraps at 2^32 (the core only ever uses differences). */
 uint32_t fw_hal_micros(void);
 
@@ -34,5 +38,9 @@ size_t fw_hal_serial_read(uint8_t *buf, size_t cap);
 
 /* Offer `len` bytes to the UART; returns how many it took (the rest is offered again later). */
 size_t fw_hal_serial_write(const uint8_t *buf, size_t len);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif

@@ -11,6 +11,10 @@
 #include <stddef.h>
 #include <stdint.h>
 
+#ifdef __cplusplus
+extern "C" {
+#endif
+
 #define FW_PROTOCOL_VERSION 1u
 #define FW_HEADER_SIZE 6u
 #define FW_CRC_SIZE 2u
@@ -169,5 +173,9 @@ void fw_decoder_reset(fw_decoder_t *d);
 /* Push one byte. FW_DEC_FRAME: `*out` holds a checked message. FW_DEC_ERROR: `*err` says why a frame
  * was dropped (an overrun is reported once, when it starts). Two 0x00 in a row are idle, not an error. */
 fw_dec_result_t fw_decoder_push(fw_decoder_t *d, uint8_t byte, fw_msg_t *out, fw_error_t *err);
+
+#ifdef __cplusplus
+}
+#endif
 
 #endif
