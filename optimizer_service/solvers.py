@@ -144,6 +144,7 @@ class Solver:
         self.base_eval: Evaluation | None = None
         self._t_last = options.line_step_kpa  # line-search start, adapted to the last accepted step
         self._delta = options.delta_kpa  # probe step; halved (down to Δ/4) when a step finds no descent
+        self._flat_shift = False  # the last GDS step moved through a flat (unresponsive) pressure range
         self._gen = self._run()
         self._pending: Trial | None = None
         self._started = False
@@ -220,10 +221,14 @@ class Solver:
             self._accept(self.base)
 
     def _responded(self, base: Record, probe: Record, chamber: int) -> bool:
-        """Did the probe move the samples of this chamber's region measurably (not a flat response)?"""
+        """Did the probe move the samples of this chamber's region measurably (not a flat response)?
+
+        The threshold scales with the probe's size: response_min_mm is for a change of Δ.
+        """
         region = self.objective.weights[:, chamber] > 0
         disp = np.linalg.norm(probe.obs.points_m - base.obs.points_m, axis=1)
-        return float(disp[region].mean()) * 1000.0 > self.options.response_min_mm
+        dp = float(np.max(np.abs(probe.a_kpa - base.a_kpa)))
+        return float(disp[region].mean()) * 1000.0 > self.options.response_min_mm * min(1.0, dp / self.options.delta_kpa)
 
     def _max_step(self, a: np.ndarray, s: np.ndarray) -> float:
         """Largest t with lo <= a + t·s <= hi."""
@@ -246,13 +251,15 @@ class Solver:
         Returns (improved, jacobian of d). The best point seen in the step becomes the new base.
         """
         base, ev0 = self.base, self.base_eval
-        a = base.a_kpa
+        d_entry = ev0.D
         jac = np.zeros((self.objective.k, self.k))
         grad = np.zeros(self.k)
         best, best_ev = None, None
+        self._flat_shift = False
         for i in range(self.k):
-            h = self._delta
             while True:
+                a = base.a_kpa
+                h = self._delta
                 if a[i] + h <= self.hi[i]:
                     hs = h
                 elif a[i] - h >= self.lo[i]:
@@ -267,21 +274,27 @@ class Solver:
                 ev = self._evaluate(rec)
                 if best is None or ev.D < best_ev.D:
                     best, best_ev = rec, ev
-                # A flat response (pre-tensioned skin below its opening pressure) is no gradient:
-                # probe further instead of mistaking it for convergence.
-                if self._responded(base, rec, i) or abs(hs) >= self.hi[i] - self.lo[i]:
-                    break
-                h *= 2.0
+                # A flat response (pre-tensioned skin below its opening pressure) is no gradient, and
+                # no reason to stop: the probe point is as good as the base, so move the base there
+                # and probe again from it, until the skin lifts (then the difference is over Δ at the onset).
+                if hs > 0 and not self._responded(base, rec, i) and rec.a_kpa[i] < self.hi[i]:
+                    base, ev0 = rec, ev
+                    self._flat_shift = True
+                    continue
+                break
             if hs != 0.0:
                 jac[:, i] = (ev.d - ev0.d) / hs
                 grad[i] = (ev.D - ev0.D) / hs
+        if self._flat_shift:
+            self._accept(base, ev0)
+        a = base.a_kpa
         s = -grad
         # Do not push against a limit the point already sits on.
         s[(a >= self.hi) & (s > 0)] = 0.0
         s[(a <= self.lo) & (s < 0)] = 0.0
         if not np.any(s):
             self._take_best(best, best_ev)
-            return False, jac
+            return self.base_eval.D < d_entry, jac
         s = s / np.max(np.abs(s))
         t_max = self._max_step(a, s)
         t = min(self._t_last, t_max)
@@ -310,7 +323,8 @@ class Solver:
             self._t_last = max(found[0], self.options.min_step_kpa)
             if best is None or found[2].D <= best_ev.D:
                 best, best_ev = found[1], found[2]
-        return self._take_best(best, best_ev), jac
+        self._take_best(best, best_ev)
+        return self.base_eval.D < d_entry, jac
 
     def _take_best(self, rec: Record | None, ev: Evaluation | None) -> bool:
         if rec is not None and ev.D < self.base_eval.D:
@@ -335,7 +349,8 @@ class Solver:
                            given_frame=given, pose=self.pose.pose.copy(), pose_mode=self.pose.mode,
                            pose_bound_hit=bool(self.pose.bound_hit), steps=self.steps,
                            broyden_steps=self.broyden_steps, actuations=len(self.history),
-                           history=list(self.history), reason=self.reason, icp=list(self.pose.history))
+                           history=list(self.history), reason=self.reason, icp=list(self.pose.history),
+                           best=self.base)
 
 
 class GdsSolver(Solver):
@@ -462,6 +477,7 @@ class SolveResult:
     history: list[Record]
     reason: str
     icp: list = field(default_factory=list)
+    best: Record | None = None  # the record of a_opt (its samples are the final surface)
 
     @property
     def D(self) -> float:

@@ -1,0 +1,126 @@
+"""Reports of a solve: result.json (a superset of shared.messages.JobResult) and PNG figures (matplotlib Agg)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from optimizer_service.solvers import SolveResult
+from shared.messages import JobResult, to_builtins
+
+
+def job_result(res: SolveResult, *, job_id: str, wall_s: float, run_dir: str = "", state: str = "done") -> JobResult:
+    """The bus/result message of a finished (or stopped) solve."""
+    return JobResult(
+        job_id=job_id, state=state, solver=res.solver, actuations=res.actuations, steps=res.steps,
+        broyden_steps=res.broyden_steps, a_opt_kpa=[float(x) for x in res.a_opt_kpa],
+        pose=[float(x) for x in np.asarray(res.pose).ravel()], pose_mode=res.pose_mode,
+        pose_bound_hit=res.pose_bound_hit, mean_err_mm=res.mean_err_mm, max_err_mm=res.max_err_mm,
+        mean_err_given_frame_mm=res.given_frame.mean_err_mm, max_err_given_frame_mm=res.given_frame.max_err_mm,
+        D=res.D, D_history=[float(h.D) for h in res.history],
+        mean_err_history_mm=[float(h.mean_err_mm) for h in res.history], wall_s=float(wall_s),
+        reason=res.reason, run_dir=run_dir)
+
+
+def result_dict(res: SolveResult, *, job_id: str, wall_s: float, run_dir: str = "", state: str = "done",
+                chamber_names=(), extra: dict | None = None) -> dict:
+    """JobResult's fields plus what a lab engineer wants to look at afterwards."""
+    out = to_builtins(job_result(res, job_id=job_id, wall_s=wall_s, run_dir=run_dir, state=state))
+    counts, edges = res.evaluation.eta_histogram()
+    out.update({
+        "chambers": list(chamber_names),
+        "samples_used": int(res.evaluation.mask.sum()),
+        "samples_total": int(res.evaluation.mask.size),
+        "d": [float(x) for x in res.evaluation.d],
+        "D_given_frame": float(res.given_frame.D),
+        "eta_histogram": {"edges": [float(e) for e in edges], "counts": [int(c) for c in counts]},
+        "eta_mean": float(res.evaluation.eta[res.evaluation.mask].mean()),
+        "history": [{"actuation": h.actuation, "step": h.step, "kind": h.kind,
+                     "a_kpa": [float(x) for x in h.a_kpa], "measured_kpa": [float(x) for x in h.obs.pressure_kpa],
+                     "D": float(h.D), "d": [float(x) for x in h.d], "mean_err_mm": float(h.mean_err_mm),
+                     "max_err_mm": float(h.max_err_mm)} for h in res.history],
+        "icp": [{"kind": r.kind, "fitness_before": r.fitness_before, "rmse_before_mm": r.rmse_before_m * 1000,
+                 "fitness_after": r.fitness_after, "rmse_after_mm": r.rmse_after_m * 1000,
+                 "bound_hit": r.bound_hit} for r in res.icp],
+    })
+    if extra:
+        out.update(extra)
+    return out
+
+
+def write_report(out_dir: Path, res: SolveResult, *, job_id: str, wall_s: float, state: str = "done",
+                 chamber_names=(), extra: dict | None = None, figures: bool = True) -> Path:
+    """Write DIR/result.json (and the PNGs); returns the path of result.json."""
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    data = result_dict(res, job_id=job_id, wall_s=wall_s, run_dir=str(out_dir), state=state,
+                       chamber_names=chamber_names, extra=extra)
+    path = out_dir / "result.json"
+    path.write_text(json.dumps(data, indent=1) + "\n")
+    if figures:
+        write_figures(out_dir, res, chamber_names)
+    return path
+
+
+def write_figures(out_dir: Path, res: SolveResult, chamber_names=()) -> list[Path]:
+    """error_map.png (final surface coloured by error, mm), convergence.png, pressures.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    pts = (res.best or res.history[-1]).obs.points_m
+    ev = res.evaluation
+    m = ev.mask
+    fig, ax = plt.subplots(figsize=(5.2, 5.2))
+    sc = ax.scatter(pts[m, 0] * 1000, pts[m, 1] * 1000, c=ev.err_m[m] * 1000, cmap="viridis", s=28, marker="s")
+    ax.scatter(pts[~m, 0] * 1000, pts[~m, 1] * 1000, c="lightgrey", s=8, marker="x", label="off the target")
+    fig.colorbar(sc, ax=ax, label="|p − c| (mm)")
+    ax.set_xlabel("x (mm, body's left →)")
+    ax.set_ylabel("y (mm, up)")
+    ax.set_aspect("equal")
+    ax.set_title(f"{res.solver}: mean {ev.mean_err_mm:.2f} mm, max {ev.max_err_mm:.2f} mm")
+    if (~m).any():
+        ax.legend(loc="lower right", fontsize=7)
+    fig.tight_layout()
+    paths.append(out_dir / "error_map.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    n = np.arange(1, len(res.history) + 1)
+    fig, ax1 = plt.subplots(figsize=(6.4, 3.8))
+    ax1.semilogy(n, [h.D for h in res.history], "o-", ms=3, label="D")
+    ax1.set_xlabel("actuation")
+    ax1.set_ylabel("D")
+    ax2 = ax1.twinx()
+    ax2.plot(n, [h.mean_err_mm for h in res.history], "s-", ms=3, color="tab:orange", label="mean error")
+    ax2.set_ylabel("mean error (mm)")
+    for kind, marker in (("broyden", "^"), ("line", "v")):
+        sel = [i for i, h in enumerate(res.history) if h.kind == kind]
+        ax1.plot(n[sel], [res.history[i].D for i in sel], marker, ms=6, mfc="none", color="k", label=kind)
+    ax1.legend(loc="upper right", fontsize=7)
+    ax1.set_title(f"{res.solver}: {res.actuations} actuations, {res.steps} steps ({res.broyden_steps} Broyden)")
+    fig.tight_layout()
+    paths.append(out_dir / "convergence.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    a = np.array([h.a_kpa for h in res.history])
+    steps = np.array([h.step for h in res.history])
+    fig, ax = plt.subplots(figsize=(6.4, 3.8))
+    names = list(chamber_names) or [f"chamber {i}" for i in range(a.shape[1])]
+    for i in range(a.shape[1]):
+        ax.plot(n, a[:, i], ".-", label=names[i])
+    for s in np.flatnonzero(np.diff(steps)) + 1:
+        ax.axvline(n[s] - 0.5, color="lightgrey", lw=0.6, zorder=0)
+    ax.set_xlabel("actuation (grey lines: a new step begins)")
+    ax.set_ylabel("pressure (kPa)")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    paths.append(out_dir / "pressures.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+    return paths
