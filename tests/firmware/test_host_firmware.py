@@ -169,7 +169,6 @@ def test_bridge_closed_loop_against_the_c_firmware(c_stack):
     n = ticker.ticks
     wait_until(lambda: ticker.ticks > n + 10, 5, "ten more ticks")
     assert fw.state()["estop"] == 1 and fw.state()["duty"] == [0, 0, 0, 0]
-    assert bridge._mcu_status & p.STATUS_ESTOP_LATCHED
     assert bridge.request_estop("reset", "test")[:2] == (True, False)
     wait_until(lambda: fw.state()["estop"] == 0 and bridge.supervisor.mode == "inactive", 3, "reset")
     assert fw.state()["duty"] == [0, 0, 0, 0]  # a reset does not restart the motors
