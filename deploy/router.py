@@ -46,6 +46,9 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(sig, lambda *_: stop.set())
     print(f"mannequin router: ready, zid {session.zid()}, listening on {', '.join(_listening(conf, listen))}",
           flush=True)
-    stop.wait()
+    # Wait with a timeout: a SIGTERM taken by one of Zenoh's threads only sets a flag, and the main
+    # thread runs the handler when it next wakes (an untimed wait missed 1 in 5 parent-death signals).
+    while not stop.wait(0.5):
+        pass
     session.close()
     return 0

@@ -51,7 +51,8 @@ def main(argv=None) -> int:
             print(f"{args.name}: crashing on purpose (start {start_no})", flush=True)
             os._exit(3)
         print(f"mannequin {args.name}: ready (start {start_no})", flush=True)
-        stop.wait()
+        while not stop.wait(0.5):  # a timeout: the main thread must wake to run signal handlers
+            pass
     return 0
 
 

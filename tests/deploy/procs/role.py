@@ -52,7 +52,8 @@ def listen(args, keys: Keys) -> int:
         for target in (puts, queries):
             threading.Thread(target=target, daemon=True).start()
         print(f"mannequin {args.role}: ready", flush=True)
-        stop.wait()
+        while not stop.wait(0.5):  # a timeout: the main thread must wake to run signal handlers
+            pass
     return 0
 
 
