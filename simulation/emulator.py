@@ -109,6 +109,8 @@ class Firmware:
             if m.engage and not self.estop:
                 self.duty[:] = 0.0
                 self._send(p.Fault(self.time_us, p.FAULT_ESTOP, 0xFF, 1))
+            elif not m.engage and self.estop:  # PROTOCOL.md: a reset is announced too (detail 0)
+                self._send(p.Fault(self.time_us, p.FAULT_ESTOP, 0xFF, 0))
             self.estop = m.engage
             self._send(p.Ack(frame.seq, m.TYPE, p.ACK_OK))
         else:
