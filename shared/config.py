@@ -119,6 +119,10 @@ class RoiConfig(Section):
                               _m("B-spline control points (u, v)", min_length=2, max_length=2)] = _d([14, 14])
     sample_grid: Annotated[list[Annotated[int, msgspec.Meta(ge=2, le=200)]],
                            _m("samples (u, v) taken on the fitted surface", min_length=2, max_length=2)] = _d([13, 25])
+    spline_smoothing: Annotated[float, _m("B-spline second-difference penalty, relative to the data term",
+                                          ge=0.0)] = 1e-3
+    spline_margin_uv: Annotated[float, _m("scan points this far outside [0, 1]² still shape the fit", ge=0.0,
+                                          le=0.5)] = 0.08
 
     def __post_init__(self) -> None:
         for name in ("x_range_m", "y_range_m", "z_range_m"):
@@ -334,6 +338,13 @@ class OptimizerConfig(Section):
     pose_bound_mm: Annotated[float, _m("bounded pose: largest translation from the initial alignment", ge=0.0)] = 15.0
     incremental_step: Annotated[float, _m("baseline step, in units of Δ", gt=0.0)] = 1.0
     run_dir: Annotated[str, _m("where job run folders go")] = "../../runs"
+    line_step_kpa: Annotated[float, _m("first line-search step (largest pressure change), then adapted",
+                                       gt=0.0)] = 4.0
+    min_step_kpa: Annotated[float, _m("the line search gives up below this step", gt=0.0)] = 0.125
+    response_min_mm: Annotated[float, _m("a probe of Δ that moves its region's samples less than this saw a flat "
+                                         "(pre-tensioned) response", gt=0.0)] = 1.0
+    align: Annotated[Literal["auto", "given", "coarse"],
+                     _m("initial alignment: auto = coarse only for a target rotated beyond the pose bound")] = "auto"
 
 
 class JobsConfig(Section):
