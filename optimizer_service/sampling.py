@@ -111,11 +111,14 @@ def sample_grid_uv(roi: RoiConfig) -> np.ndarray:
 class Sampler:
     """Turns a scan into :class:`Samples` on the rig's RoI (pure, deterministic)."""
 
-    def __init__(self, roi: RoiConfig, *, smoothing: float = 1e-3, margin_uv: float = 0.08,
+    def __init__(self, roi: RoiConfig, *, smoothing: float | None = None, margin_uv: float | None = None,
                  project_k: int = 12, project_radius_m: float = 0.006, min_points: int = 200) -> None:
         self.roi = roi
-        self.smoothing = smoothing  # penalty weight relative to the data term per control point
-        self.margin_uv = margin_uv  # scan points this far outside [0, 1]² still steer the edges
+        # penalty weight relative to the data term per control point
+        self.smoothing = roi.spline_smoothing if smoothing is None else smoothing
+        # scan points this far outside [0, 1]² still steer the edges
+        self.margin_uv = roi.spline_margin_uv if margin_uv is None else margin_uv
+        margin_uv = self.margin_uv
         self.project_k = project_k
         self.project_radius_m = project_radius_m
         self.min_points = min_points
