@@ -41,8 +41,10 @@ def users_file(tmp: Path) -> Path:
     return path
 
 
-def make_ca(out: Path) -> Path:
-    subprocess.run(["bash", str(CA_SCRIPT), str(out), "bridge", "optimizer"], check=True, capture_output=True,
+def make_ca(out: Path, *names: str) -> Path:
+    """A test CA in ``out`` with a router certificate (also for 10.213.0.1) and one per name."""
+    subprocess.run(["bash", str(CA_SCRIPT), str(out), *(names or ("bridge", "optimizer"))], check=True,
+                   capture_output=True,
                    env={"PATH": "/usr/bin:/bin", "ROUTER_SANS": "IP:10.213.0.1", "DAYS": "2"})
     return out
 
@@ -71,27 +73,44 @@ def acl_user(name: str) -> tuple[str, str]:
 FAIL_FAST = ("connect/timeout_ms=3000", "connect/exit_on_failure=true")
 
 
-def acl_scenario(where: Where, tmp: Path, router_listen: str, endpoint: str, *, acl: bool = True) -> dict:
-    """Router with router-acl.json5; the bridge listens; the monitor, then the optimizer, command it.
+def tls_sets(ca: Path, name: str) -> tuple[str, ...]:
+    """client-tls.json5 overrides: trust ``ca`` and show ``name``'s certificate."""
+    return (f"transport/link/tls/root_ca_certificate={json.dumps(str(ca / 'ca.pem'))}",
+            f"transport/link/tls/connect_certificate={json.dumps(str(ca / f'{name}.pem'))}",
+            f"transport/link/tls/connect_private_key={json.dumps(str(ca / f'{name}.key'))}")
 
-    Returns the bridge's and commanders' output so the caller asserts on it. With ``acl=False`` the
-    same users log in to a router without access control (the control experiment).
+
+def acl_scenario(where: Where, tmp: Path, router_listen: str, endpoint: str, *, acl: bool = True,
+                 secure: bool = False) -> dict:
+    """A router with roles; the bridge listens; the monitor, then the optimizer, command it.
+
+    ``secure=False``: router-acl.json5, roles by user name (client-acl.json5). ``secure=True``:
+    router-secure.json5, roles by certificate under mutual TLS (client-tls.json5). Returns the bridge's
+    and commanders' output so the caller asserts on it. With ``acl=False`` the same clients log in to
+    a router without access control (the control experiment).
     """
-    cfg = derive("router-acl.json5", tmp / "router-acl.json5",
-                 {"/etc/mannequin/zenoh-users.txt": str(users_file(tmp))})
+    if secure:
+        ca = make_ca(tmp / "ca", "bridge", "optimizer", "monitor")
+        cfg = derive("router-secure.json5", tmp / "router-secure.json5", {"/etc/mannequin/tls/": f"{ca}/"})
+        client = ZENOH_DIR / "client-tls.json5"
+        creds = lambda name: tls_sets(ca, name)  # noqa: E731
+    else:
+        cfg = derive("router-acl.json5", tmp / "router-acl.json5",
+                     {"/etc/mannequin/zenoh-users.txt": str(users_file(tmp))})
+        client = ZENOH_DIR / "client-acl.json5"
+        creds = acl_user
     if not acl:
         cfg.write_text(cfg.read_text().replace("enabled: true,", "enabled: false,", 1))
     router = start_router(where, cfg, router_listen, tmp)
-    client = ZENOH_DIR / "client-acl.json5"
     procs = [router]
     try:
-        bridge = role(where, "listen", "bridge", client, endpoint, tmp, *acl_user("bridge"), *FAIL_FAST)
+        bridge = role(where, "listen", "bridge", client, endpoint, tmp, *creds("bridge"), *FAIL_FAST)
         procs.append(bridge)
         bridge.wait_for(r"mannequin bridge: ready", 30)
-        monitor = role(where, "command", "monitor", client, endpoint, tmp, *acl_user("monitor"), *FAIL_FAST)
+        monitor = role(where, "command", "monitor", client, endpoint, tmp, *creds("monitor"), *FAIL_FAST)
         procs.append(monitor)
         assert monitor.popen.wait(60) == 0, monitor.output
-        optimizer = role(where, "command", "optimizer", client, endpoint, tmp, *acl_user("optimizer"), *FAIL_FAST)
+        optimizer = role(where, "command", "optimizer", client, endpoint, tmp, *creds("optimizer"), *FAIL_FAST)
         procs.append(optimizer)
         assert optimizer.popen.wait(60) == 0, optimizer.output
         bridge.wait_for(r"query from=optimizer", 20)
@@ -108,12 +127,7 @@ def tls_scenario(where: Where, tmp: Path, router_listen: str, endpoint: str) -> 
     cfg = derive("router-tls.json5", tmp / "router-tls.json5", {"/etc/mannequin/tls/": f"{good}/"})
     router = start_router(where, cfg, router_listen, tmp)
     client = ZENOH_DIR / "client-tls.json5"
-
-    def tls(ca: Path, name: str) -> tuple[str, ...]:
-        return (f"transport/link/tls/root_ca_certificate={json.dumps(str(ca / 'ca.pem'))}",
-                f"transport/link/tls/connect_certificate={json.dumps(str(ca / f'{name}.pem'))}",
-                f"transport/link/tls/connect_private_key={json.dumps(str(ca / f'{name}.key'))}")
-
+    tls = tls_sets
     procs = [router]
     try:
         bridge = role(where, "listen", "bridge", client, endpoint, tmp, *tls(good, "bridge"), *FAIL_FAST)

@@ -110,6 +110,14 @@ def test_acl_across_namespaces(netlab, tmp_path):
     assert "present=bridge,monitor" in out["monitor"]  # c sees a's presence through r
 
 
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is missing (Debian package openssl)")
+def test_roles_by_certificate_across_namespaces(netlab, tmp_path):
+    ep = f"tls/{ROUTER}:7448"
+    out = lab.acl_scenario(netlab.where, tmp_path, ep, ep, secure=True)
+    assert "put from=optimizer" in out["bridge"] and "from=monitor" not in out["bridge"], out["bridge"]
+    assert "query setpoint replies=0" in out["monitor"]
+
+
 def test_messages_cross_without_acl(netlab, tmp_path):
     ep = f"tcp/{ROUTER}:7447"
     out = lab.acl_scenario(netlab.where, tmp_path, ep, ep, acl=False)

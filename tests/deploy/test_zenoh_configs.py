@@ -5,6 +5,7 @@ These run on loopback; tests/deploy/test_netns.py runs the same scenarios across
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import pytest
@@ -20,7 +21,19 @@ CONFIGS = sorted(lab.ZENOH_DIR.glob("*.json5"))
 def test_the_expected_configs_exist():
     names = {p.name for p in CONFIGS}
     assert {"local.json5", "router.json5", "client.json5", "router-tls.json5", "client-tls.json5",
-            "router-acl.json5", "client-acl.json5"} <= names
+            "router-acl.json5", "client-acl.json5", "router-secure.json5"} <= names
+
+
+def test_secure_router_has_the_same_rules_as_the_acl_router():
+    """router-secure.json5 repeats router-acl.json5's rules with roles by certificate: keep them in step."""
+    acl = json.loads(zenoh.Config.from_file(str(lab.ZENOH_DIR / "router-acl.json5")).get_json("access_control"))
+    sec = json.loads(zenoh.Config.from_file(str(lab.ZENOH_DIR / "router-secure.json5")).get_json("access_control"))
+    for s in acl["subjects"]:
+        s["cert_common_names"], s["usernames"] = s["usernames"], None
+    assert sec == acl
+    tls = zenoh.Config.from_file(str(lab.ZENOH_DIR / "router-tls.json5"))
+    secure = zenoh.Config.from_file(str(lab.ZENOH_DIR / "router-secure.json5"))
+    assert secure.get_json("transport/link/tls") == tls.get_json("transport/link/tls")
 
 
 @pytest.mark.parametrize("path", CONFIGS, ids=lambda p: p.name)
@@ -58,12 +71,25 @@ def test_acl_monitor_is_denied_optimizer_arrives(tmp_path):
     assert "present=bridge,monitor" in out["monitor"]  # reading presence is allowed
 
 
-def test_without_acl_the_monitor_gets_through(tmp_path):
+@pytest.mark.parametrize("secure", [False, pytest.param(True, marks=pytest.mark.skipif(
+    shutil.which("openssl") is None, reason="openssl is missing"))], ids=["users", "certificates"])
+def test_without_acl_the_monitor_gets_through(tmp_path, secure):
     """The control experiment: the same scenario on a router without access control."""
     port = free_tcp_port()
-    out = lab.acl_scenario(lab.local, tmp_path, f"tcp/127.0.0.1:{port}", f"tcp/127.0.0.1:{port}", acl=False)
+    proto, host = ("tls", "localhost") if secure else ("tcp", "127.0.0.1")
+    out = lab.acl_scenario(lab.local, tmp_path, f"{proto}/127.0.0.1:{port}", f"{proto}/{host}:{port}", acl=False,
+                           secure=secure)
     assert "put from=monitor" in out["bridge"] and "query from=monitor" in out["bridge"]
     assert "query setpoint replies=1" in out["monitor"]
+
+
+@pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is missing (Debian package openssl)")
+def test_roles_by_certificate(tmp_path):
+    port = free_tcp_port()
+    out = lab.acl_scenario(lab.local, tmp_path, f"tls/127.0.0.1:{port}", f"tls/localhost:{port}", secure=True)
+    assert "from=monitor" not in out["bridge"], out["bridge"]
+    assert "query setpoint replies=0" in out["monitor"] and "query ** replies=0" in out["monitor"]
+    assert "query setpoint replies=1" in out["optimizer"] and "present=bridge,monitor" in out["monitor"]
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is missing (Debian package openssl)")
