@@ -168,7 +168,8 @@ class Stack:
                  router: bool = True, router_config_file: str | Path | None = None,
                  zenoh_config: str | Path | None = None, services: Sequence[ServiceSpec] | None = None,
                  log_dir: str | Path | None = None, policy: RestartPolicy = RestartPolicy(),
-                 grace_s: float = 5.0, out: IO[str] | None = sys.stdout, cwd: str | Path | None = None):
+                 grace_s: float = 5.0, out: IO[str] | None = sys.stdout, cwd: str | Path | None = None,
+                 log_max_bytes: int = 20_000_000):
         self.rig_path = Path(rig_path) if rig_path else DEFAULT_RIG
         self.rig = rig if rig is not None else load_rig(self.rig_path)
         self.keys = Keys(self.rig.name)
@@ -183,6 +184,7 @@ class Stack:
         self.router_config_file = router_config_file
         self.policy = policy
         self.grace_s = grace_s
+        self.log_max_bytes = log_max_bytes  # a log file beyond this becomes NAME.log.1 (0: no limit)
         self.cwd = Path(cwd) if cwd else Path(__file__).resolve().parent.parent
         self.log_dir = Path(log_dir) if log_dir else Path(tempfile.gettempdir()) / "mannequin" / self.rig.name / "logs"
         self._out = _Output(out, max([len(n) for n in names] + [6]))
@@ -340,19 +342,26 @@ class Stack:
         self._update_ready(st)
 
     def _read(self, st: ServiceState, popen: subprocess.Popen, log_path: Path) -> None:
-        with open(log_path, "a") as log:
+        log = open(log_path, "a")
+        try:
             log.write(f"--- {time.strftime('%Y-%m-%d %H:%M:%S')} start {st.starts} pid {popen.pid}: "
                       f"{' '.join(st.spec.argv)}\n")
             for raw in popen.stdout:
                 text = raw.rstrip("\n")
                 log.write(raw)
                 log.flush()
+                if self.log_max_bytes and log.tell() > self.log_max_bytes:  # keep one old file: NAME.log.1
+                    log.close()
+                    os.replace(log_path, log_path.with_name(log_path.name + ".1"))
+                    log = open(log_path, "a")
                 self._out.line(st.spec.name, text)
                 if st.spec.ready_line and st.spec.ready_pattern.search(text):
                     with self._lock:
                         if st.popen is popen:
                             st.line_seen = True
                             self._update_ready(st)
+        finally:
+            log.close()
 
     def _update_ready(self, st: ServiceState) -> None:
         """Caller holds the lock."""
@@ -458,6 +467,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stack", metavar="FILE", help="TOML file of [[service]] name/command entries to supervise "
                                                    "instead of the rig's services")
     p.add_argument("--log-dir", metavar="DIR", help="per-service log files (default /tmp/mannequin/RIG/logs)")
+    p.add_argument("--log-max-mb", type=float, default=20.0,
+                   help="a service's log file beyond this size becomes NAME.log.1 (0: no limit)")
     p.add_argument("--grace", type=float, default=5.0, help="seconds between SIGTERM and SIGKILL on shutdown")
     p.add_argument("--ready-timeout", type=float, default=120.0, help="seconds to wait for every service")
     p.add_argument("--max-restarts", type=int, default=RestartPolicy.max_restarts,
@@ -483,7 +494,8 @@ def main(argv: list[str] | None = None) -> int:
             services = [s for s in services if s.name in only]
         stack = Stack(rig, rig_path=args.rig, only=only, endpoint=args.endpoint, router=args.router,
                       router_config_file=args.router_config, zenoh_config=args.zenoh_config, services=services,
-                      log_dir=args.log_dir, policy=policy, grace_s=args.grace)
+                      log_dir=args.log_dir, policy=policy, grace_s=args.grace,
+                      log_max_bytes=int(args.log_max_mb * 1e6))
     except MannequinError as exc:
         print(f"mannequin up: {exc}", file=sys.stderr)
         return 1

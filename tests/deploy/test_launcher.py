@@ -196,3 +196,16 @@ def test_children_stop_when_the_launcher_is_killed(tmp_path):
         up.stop()
         if pid is not None and pid_alive(pid):  # the test failed: do not leave the orphan behind
             os.killpg(pid, signal.SIGKILL)
+
+
+def test_log_files_roll_over(tmp_path):
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    out = _Buf()
+    with _stack(tmp_path, [fake_spec("loud", endpoint, tmp_path / "l.jsonl", "--chatter", "500")], endpoint=endpoint,
+                out=out, log_max_bytes=10_000) as stack:
+        assert stack.wait_ready(30), out.text()
+        wait_until(lambda: "chatter done" in out.text(), 30, "the chatter to end")
+    log, old = tmp_path / "logs" / "loud.log", tmp_path / "logs" / "loud.log.1"
+    assert old.exists() and 10_000 <= old.stat().st_size < 10_200
+    assert log.stat().st_size < 10_200
+    assert "chatter done" in log.read_text() + old.read_text()

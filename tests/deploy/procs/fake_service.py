@@ -30,6 +30,7 @@ def main(argv=None) -> int:
     p.add_argument("--crash-after-s", type=float, default=0.0, help="how long to live before such a crash")
     p.add_argument("--ignore-term", action="store_true", help="ignore SIGTERM (the launcher must SIGKILL)")
     p.add_argument("--grandchild", action="store_true", help="start a long-lived child process of our own")
+    p.add_argument("--chatter", type=int, default=0, help="print this many 100-byte lines once ready")
     args = p.parse_args(argv)
 
     state = Path(args.state)
@@ -51,6 +52,10 @@ def main(argv=None) -> int:
             print(f"{args.name}: crashing on purpose (start {start_no})", flush=True)
             os._exit(3)
         print(f"mannequin {args.name}: ready (start {start_no})", flush=True)
+        for i in range(args.chatter):
+            print(f"chatter {i:06d} " + "x" * 84, flush=True)
+        if args.chatter:
+            print("chatter done", flush=True)
         while not stop.wait(0.5):  # a timeout: the main thread must wake to run signal handlers
             pass
     return 0
