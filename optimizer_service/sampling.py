@@ -131,8 +131,8 @@ class Sampler:
         self._penalty = (sp.kron(lu.T @ lu, sp.eye(nv)) + sp.kron(sp.eye(nu), lv.T @ lv)).tocsc()
         self.grid_uv = sample_grid_uv(roi)
 
-    def fit(self, points_m: np.ndarray) -> SplineSurface:
-        """Penalised least-squares B-spline fit of z over (u, v) to the scan points in the RoI."""
+    def crop(self, points_m: np.ndarray) -> np.ndarray:
+        """The finite scan points over the RoI (plus margin) and inside its depth range."""
         p = np.asarray(points_m, dtype=np.float64)
         if p.ndim != 2 or p.shape[1] != 3:
             raise SamplingError(f"scan has shape {p.shape}, expected (N, 3)")
@@ -144,7 +144,12 @@ class Sampler:
         keep &= (p[:, 2] >= z0) & (p[:, 2] <= z1)
         if keep.sum() < self.min_points:
             raise SamplingError(f"scan has {int(keep.sum())} points inside the RoI, need at least {self.min_points}")
-        uv, z = uv[keep], p[keep, 2]
+        return p[keep]
+
+    def fit(self, points_m: np.ndarray) -> SplineSurface:
+        """Penalised least-squares B-spline fit of z over (u, v) to the scan points in the RoI."""
+        p = self.crop(points_m)
+        uv, z = self.roi.to_uv(p), p[:, 2]
         a = tensor_design(uv[:, 0], uv[:, 1], self.knots_u, self.knots_v)
         n_coef = a.shape[1]
         lam = self.smoothing * len(z) / n_coef
@@ -158,7 +163,7 @@ class Sampler:
 
     def sample(self, points_m: np.ndarray, normals=None) -> Samples:
         """Fit, sample the fixed grid and project each sample onto the measured surface."""
-        p = np.asarray(points_m, dtype=np.float64)
+        p = self.crop(points_m)
         surface = self.fit(p)
         uv = self.grid_uv
         s = surface.points(uv)
