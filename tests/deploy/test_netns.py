@@ -125,15 +125,15 @@ def test_messages_cross_without_acl(netlab, tmp_path):
 
 
 def test_real_services_across_namespaces(netlab, tmp_path):
-    """The router in r, the simulation and the bridge in a, the scanner in b, the monitor in c (client mode)."""
+    """Router in r, simulation and bridge in a, scanner and optimizer in b, the monitor in c (client mode)."""
     from tests.deploy.test_stack_real import _available, _rig_copy
 
-    names = [n for n in _available() if n in ("sim", "bridge", "scanner")]
+    names = _available()
     if "sim" not in names or "bridge" not in names:
         pytest.skip(f"needs the simulation and the bridge; this build has {names}")
     rig = _rig_copy(tmp_path)
     ep = f"tcp/{ROUTER}:7447"
-    hosts = {"router": "r", "sim": "a", "bridge": "a", "scanner": "b", "monitor": "c"}
+    hosts = {"router": "r", "sim": "a", "bridge": "a", "scanner": "b", "optimizer": "b", "monitor": "c"}
     where = lambda name: ["ip", "netns", "exec", netlab.ns[hosts[name]]]  # noqa: E731
     procs = []
     try:

@@ -5,6 +5,7 @@ Uses a copy of sim.toml under its own rig name and serial path, so it cannot mee
 
 from __future__ import annotations
 
+import importlib
 import importlib.util
 import os
 
@@ -12,6 +13,7 @@ import pytest
 
 from deploy.launcher import Stack
 from shared import messages as m
+from shared.cli import COMMANDS
 from shared.config import load_rig
 from shared.keys import Keys
 from shared.session import make_zenoh_config, open_session, services_present
@@ -20,12 +22,14 @@ from tests.support import ROOT, free_tcp_port
 
 pytestmark = pytest.mark.slow
 
-MODULES = {"sim": "simulation.cli", "bridge": "firmware_bridge.cli", "scanner": "scanner_service.cli",
-           "optimizer": "optimizer_service.cli"}
-
-
 def _available() -> list[str]:
-    return [n for n, mod in MODULES.items() if importlib.util.find_spec(mod) is not None]
+    """The services whose ``mannequin NAME`` entry exists in this build (others are still being written)."""
+    names = []
+    for name in ("sim", "bridge", "scanner", "optimizer"):
+        module, func = COMMANDS[name][0].split(":")
+        if importlib.util.find_spec(module) is not None and hasattr(importlib.import_module(module), func):
+            names.append(name)
+    return names
 
 
 def _rig_copy(tmp_path):
@@ -44,7 +48,7 @@ def _rig_copy(tmp_path):
 
 
 def test_stack_of_real_services(tmp_path):
-    names = [n for n in _available() if n in ("sim", "bridge", "scanner")]
+    names = _available()
     if "sim" not in names or "bridge" not in names:
         pytest.skip(f"needs the simulation and the bridge; this build has {names}")
     rig_path = _rig_copy(tmp_path)
