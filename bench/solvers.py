@@ -10,7 +10,8 @@ the Markdown table of docs/BENCHMARKS.md.
 
 Cases: core = gds, hybrid, incremental ×1.0/1.5/2.0 Δ, DFO-LS and Py-BOBYQA (same actuation budget as the
 hybrid on that body); ablation = hybrid without ICP, without the normal term, with λ = 1; misaligned =
-hybrid on the target rotated 20° and shifted 5 cm; init = hybrid from 40 % and 80 % of full actuation.
+hybrid on the target rotated 20° and shifted 5 cm; init = hybrid from 40 % and 80 % of full actuation;
+core_w0 = core with the normal term off (ϖ = 0). Any case name + "@w0" runs with ϖ = 0.
 """
 
 from __future__ import annotations
@@ -38,6 +39,8 @@ CASES = {
     "misaligned": ["hybrid_misaligned"],
     "init": ["hybrid_init40", "hybrid_init80"],
 }
+# the same without the normal term (ϖ = 0): on the bundled bodies the normal term dominates D
+CASES["core_w0"] = [f"{c}@w0" for c in CASES["core"]]
 
 
 class TimedPlant:
@@ -71,6 +74,11 @@ def _waist_eta(ev, weights, rig) -> float:
 
 
 def solve_case(case: str, body: str, rig, out: Path, seed: int) -> dict:
+    if case.endswith("@w0"):
+        rig = msgspec.structs.replace(rig, optimizer=msgspec.structs.replace(rig.optimizer, normal_weight=0.0))
+        row = solve_case(case[:-3], body, rig, out, seed)
+        row["case"] = case
+        return row
     mesh = load_mesh(bodies_dir() / f"{body}_roi.ply")
     plant = TimedPlant(SimPlant(rig, seed=seed))
     full = rig.max_kpa()
@@ -95,7 +103,8 @@ def solve_case(case: str, body: str, rig, out: Path, seed: int) -> dict:
     elif case.startswith("hybrid_init"):
         solver_name, kw["initial_kpa"] = "hybrid", full * float(case[len("hybrid_init"):]) / 100.0
     if solver_name in ("dfols", "bobyqa"):
-        return _dfo_case(solver_name, body, rig, mesh, plant, out)
+        suffix = "@w0" if rig.optimizer.normal_weight == 0.0 else ""
+        return _dfo_case(solver_name, body, rig, mesh, plant, out, suffix)
     t0 = time.perf_counter()
     solver, sampler = setup_solver(rig, mesh, solver=solver_name, **kw)
     res = run(solver, plant, sampler)
@@ -121,9 +130,9 @@ def _row(case, body, steps, actuations, broyden, ev, given, wall, plant_s, reaso
             "reason": reason, "a_opt_kpa": [float(x) for x in a_opt], "trials_inside_limits": inside}
 
 
-def _dfo_case(name, body, rig, mesh, plant, out: Path) -> dict:
+def _dfo_case(name, body, rig, mesh, plant, out: Path, suffix: str = "") -> dict:
     """DFO-LS (residuals) or Py-BOBYQA (D) with the hybrid's actuation budget, fixed (given) pose."""
-    hyb = out / f"{body}__hybrid.json"
+    hyb = out / f"{body}__hybrid{suffix}.json"
     budget = json.loads(hyb.read_text())["actuations"] if hyb.exists() else 60
     solver, sampler = setup_solver(rig, mesh, solver="gds", pose_mode="fixed")
     obj = solver.objective
@@ -133,7 +142,10 @@ def _dfo_case(name, body, rig, mesh, plant, out: Path) -> dict:
     best = {"D": np.inf}
 
     def measure(a):
-        a = np.minimum(np.maximum(np.asarray(a, float), lo), hi)  # round-off only: both keep to the bounds
+        a = np.asarray(a, float)
+        if np.any(a < lo - 1e-9) or np.any(a > hi + 1e-9):
+            raise AssertionError(f"{name} proposed {a.tolist()} outside the limits")
+        a = np.minimum(np.maximum(a, lo), hi)  # round-off only (checked above): both keep to the bounds
         o = observe(sampler, plant.actuate(a))
         ev = obj.evaluate(o.points_m, o.normals, np.eye(4))
         if ev.D < best["D"]:
@@ -191,6 +203,7 @@ def cmd_run(args) -> int:
 def cmd_table(args) -> int:
     rows = [json.loads(p.read_text()) for p in sorted(Path(args.out).glob("*.json"))]
     order = [c for g in CASES.values() for c in g]
+    order += [c + "@w0" for c in order if not c.endswith("@w0")]
     rows.sort(key=lambda r: (r["body"], order.index(r["case"]) if r["case"] in order else 99))
     gds = {r["body"]: r for r in rows if r["case"] == "gds"}
     print("| body | case | steps | actuations | Broyden | mean / max error mm (estimated pose) | "
@@ -200,7 +213,7 @@ def cmd_table(args) -> int:
         base = gds.get(r["body"])
         ratio = f"{r['wall_s'] / base['wall_s']:.2f}" if base else "—"
         note = []
-        if "eta_waist" in r and r["case"] in ("hybrid", "hybrid_nonormal"):
+        if "eta_waist" in r and r["case"] in ("hybrid", "hybrid_nonormal", "hybrid@w0"):
             note.append(f"η waist {r['eta_waist']:.4f}")
         if "pose_error_vs_truth" in r:
             note.append("pose error vs truth {:.1f}° {:.1f} mm".format(*r["pose_error_vs_truth"]))
