@@ -14,7 +14,8 @@ import subprocess
 import pytest
 
 from tests.deploy import lab
-from tests.support import Proc, mannequin
+from shared.config import load_rig
+from tests.support import PYTHON, Proc, mannequin
 
 pytestmark = pytest.mark.netns
 
@@ -124,8 +125,12 @@ def test_messages_cross_without_acl(netlab, tmp_path):
     assert "put from=monitor" in out["bridge"] and "put from=optimizer" in out["bridge"]
 
 
-def test_real_services_across_namespaces(netlab, tmp_path):
-    """Router in r, simulation and bridge in a, scanner and optimizer in b, the monitor in c (client mode)."""
+def _real_stack(netlab, tmp_path, *, acl: bool) -> str:
+    """Router in r, simulation and bridge in a, scanner and optimizer in b, the monitor in c (client mode).
+
+    With ``acl``, the router is router-acl.json5 and each service logs in as its role with its own
+    client-acl.json5, as on a lab network. Returns the monitor's snapshot.
+    """
     from tests.deploy.test_stack_real import _available, _rig_copy
 
     names = _available()
@@ -135,19 +140,41 @@ def test_real_services_across_namespaces(netlab, tmp_path):
     ep = f"tcp/{ROUTER}:7447"
     hosts = {"router": "r", "sim": "a", "bridge": "a", "scanner": "b", "optimizer": "b", "monitor": "c"}
     where = lambda name: ["ip", "netns", "exec", netlab.ns[hosts[name]]]  # noqa: E731
-    procs = []
+
+    def zenoh_args(role: str) -> list[str]:
+        if not acl:
+            return ["--mode", "client"]
+        cfg = lab.derive("client-acl.json5", tmp_path / f"{role}.json5",
+                         {'user: "monitor"': f'user: "{role}"', 'password: "change-me"': f'password: "{role}-secret"'})
+        return ["--zenoh-config", str(cfg)]
+
+    procs, commands = [], {}
     try:
-        procs.append(Proc(where("router") + mannequin("router", "--listen", ep), "router", tmp_path))
-        procs[-1].wait_for(r"mannequin router: ready", 30)
+        if acl:
+            cfg = lab.derive("router-acl.json5", tmp_path / "router-acl.json5",
+                             {"/etc/mannequin/zenoh-users.txt": str(lab.users_file(tmp_path))})
+            procs.append(lab.start_router(where, cfg, ep, tmp_path))
+        else:
+            procs.append(Proc(where("router") + mannequin("router", "--listen", ep), "router", tmp_path))
+            procs[-1].wait_for(r"mannequin router: ready", 30)
         for name in names:
-            procs.append(Proc(where(name) + mannequin(name, "--rig", str(rig), "--connect", ep, "--mode", "client"),
+            procs.append(Proc(where(name) + mannequin(name, "--rig", str(rig), "--connect", ep, *zenoh_args(name)),
                               name, tmp_path))
         for p in procs[1:]:
             p.wait_for(rf"mannequin {p.name}: ready", 90)
-        mon = Proc(where("monitor") + mannequin("monitor", "--rig", str(rig), "--connect", ep, "--mode", "client",
+        mon = Proc(where("monitor") + mannequin("monitor", "--rig", str(rig), "--connect", ep, *zenoh_args("monitor"),
                                                 "--snapshot-after", "4"), "monitor", tmp_path)
         procs.append(mon)
         assert mon.popen.wait(60) == 0, mon.output
+        if acl:  # a setpoint for the real bridge: from the monitor's machine (denied), the optimizer's (accepted)
+            rig_name = load_rig(rig).name
+            for name in ("monitor", "optimizer"):
+                cmd = Proc(where(name) + [PYTHON, *lab.ROLE, "command", name, "--config", zenoh_args(name)[1],
+                                          "--connect", ep, "--rig-name", rig_name, "--kpa", "1.0,1.0,0.5,0.5"],
+                           f"setpoint-{name}", tmp_path)
+                procs.append(cmd)
+                assert cmd.popen.wait(60) == 0, cmd.output
+                commands[name] = cmd.output
     finally:
         for p in reversed(procs):
             p.stop()
@@ -156,7 +183,20 @@ def test_real_services_across_namespaces(netlab, tmp_path):
     services = out.splitlines()[[i for i, line in enumerate(out.splitlines()) if "optimizer" in line][0] + 2]
     assert services.count("up") >= len(names), out
     if "scanner" in names:
-        assert " 0 frames" not in out, out  # clouds crossed b → r → c
+        assert " 0 frames" not in out, out  # clouds crossed b → r → c (and sim/surface a → r → b)
+    if acl:
+        assert "query setpoint replies=0" in commands["monitor"], commands["monitor"]
+        assert "reply accepted=True" in commands["optimizer"], commands["optimizer"]
+    return out
+
+
+def test_real_services_across_namespaces(netlab, tmp_path):
+    _real_stack(netlab, tmp_path, acl=False)
+
+
+def test_real_services_with_access_control(netlab, tmp_path):
+    """The roles of router-acl.json5 let every real service do its job (a missing rule fails silently)."""
+    _real_stack(netlab, tmp_path, acl=True)
 
 
 @pytest.mark.skipif(shutil.which("openssl") is None, reason="openssl is missing (Debian package openssl)")

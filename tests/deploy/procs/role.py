@@ -66,13 +66,17 @@ def command(args, keys: Keys) -> int:
     with s:
         print("connected", flush=True)
         print(f"present={','.join(services_present(s.session, keys, 2.0))}", flush=True)
-        req = messages.SetpointRequest(pressure_kpa=[1.0, 2.0], source=args.role, request_id="r1")
+        kpa = [float(x) for x in args.kpa.split(",")]
+        req = messages.SetpointRequest(pressure_kpa=kpa, source=args.role, request_id="r1")
         s.session.put(keys.bridge_setpoint, messages.encode(req))
         # a query travels the same link after the put: once it is answered (or refused), the router
         # has already routed (or dropped) the put
         for selector in (keys.bridge_setpoint, keys.all):
             replies = [r for r in s.session.get(selector, payload=messages.encode(req), timeout=3.0) if r.ok]
             print(f"query {selector.rsplit('/', 1)[-1]} replies={len(replies)}", flush=True)
+            for r in replies:
+                rep = messages.decode(r.ok.payload.to_bytes(), messages.SetpointReply)
+                print(f"reply accepted={rep.accepted} reason={rep.reason!r}", flush=True)
     return 0
 
 
@@ -84,6 +88,7 @@ def main(argv=None) -> int:
     p.add_argument("--connect", action="append")
     p.add_argument("--set", action="append", metavar="KEY=JSON5")
     p.add_argument("--rig-name", default="sim")
+    p.add_argument("--kpa", default="1.0,2.0", help="setpoint to send, comma-separated kPa")
     args = p.parse_args(argv)
     keys = Keys(args.rig_name)
     return listen(args, keys) if args.action == "listen" else command(args, keys)
