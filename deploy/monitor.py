@@ -217,6 +217,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refresh-hz", type=float, default=4.0, help="redraws per second")
     p.add_argument("--snapshot-after", type=float, metavar="S",
                    help="no live view: print one plain-text snapshot after S seconds and exit")
+    p.add_argument("--foxglove", type=int, metavar="PORT",
+                   help="also serve the rig to Foxglove on ws://HOST:PORT (plots, 3D point clouds)")
+    p.add_argument("--foxglove-host", default="127.0.0.1", help="address of the Foxglove server (default loopback)")
     add_zenoh_arguments(p)
     return p
 
@@ -230,7 +233,31 @@ def main(argv: list[str] | None = None) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    inbox: queue.Queue = queue.Queue(maxsize=10_000)
+    view = None
+    try:
+        rig = load_rig(args.rig)
+        if args.foxglove is not None:
+            from deploy.foxglove_view import FoxgloveView  # optional: only when asked for
+
+            try:
+                view = FoxgloveView(rig, host=args.foxglove_host, port=args.foxglove)
+            except Exception as exc:  # the SDK raises its own error types, e.g. a port in use
+                raise MannequinError(f"cannot serve Foxglove on {args.foxglove_host}:{args.foxglove}: {exc}") from None
+        return _run(args, rig, stop, view)
+    except MannequinError as exc:
+        print(f"{prog}: {exc}", file=sys.stderr)
+        return 1
+    finally:
+        if view is not None:
+            view.close()
+
+
+def _run(args, rig: RigConfig, stop: threading.Event, view) -> int:
+    """Subscribe, then redraw (or take one snapshot) until stopped."""
+    prog = "mannequin monitor"
+    keys = Keys(rig.name)
+    model = MonitorModel(rig)
+    inbox: queue.Queue = queue.Queue(maxsize=10_000)  # Zenoh callbacks only enqueue
 
     def on_sample(sample: zenoh.Sample) -> None:
         if sample.kind == zenoh.SampleKind.PUT:
@@ -242,37 +269,32 @@ def main(argv: list[str] | None = None) -> int:
     def on_token(sample: zenoh.Sample) -> None:
         inbox.put(("token", str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT, time.time()))
 
-    try:
-        rig = load_rig(args.rig)
-        keys = Keys(rig.name)
-        model = MonitorModel(rig)
-        with ServiceSession("monitor", keys, zenoh_config_from_args(args, rig)) as s:
-            s.track(s.session.declare_subscriber(keys.all, on_sample))
-            s.track(s.session.liveliness().declare_subscriber(keys.health_all, on_token, history=True))
-            print(f"{prog}: ready, watching {keys.all}", flush=True)
+    def drain(until: float) -> None:
+        while not stop.is_set():
+            try:
+                kind, key, value, t = inbox.get(timeout=max(until - time.monotonic(), 0.0) or 0.001)
+            except queue.Empty:
+                return
+            if kind == "data":
+                model.feed(key, value, t)
+                if view is not None:
+                    view.feed(key, value, int(t * 1e9))
+            elif key != keys.health("monitor"):
+                model.liveliness(key, value)
+            if time.monotonic() >= until:
+                return
 
-            def drain(until: float) -> None:
-                while not stop.is_set():
-                    try:
-                        kind, key, value, t = inbox.get(timeout=max(until - time.monotonic(), 0.0) or 0.001)
-                    except queue.Empty:
-                        return
-                    if kind == "data":
-                        model.feed(key, value, t)
-                    elif key != keys.health("monitor"):
-                        model.liveliness(key, value)
-                    if time.monotonic() >= until:
-                        return
-
-            if args.snapshot_after is not None:
-                drain(time.monotonic() + args.snapshot_after)
-                print(render_text(model, now_s=time.time()), flush=True)
-                return 0
-            with Live(model.render(time.time()), refresh_per_second=args.refresh_hz, screen=False) as live:
-                while not stop.is_set():
-                    drain(time.monotonic() + 1.0 / args.refresh_hz)
-                    live.update(model.render(time.time()))
-    except MannequinError as exc:
-        print(f"{prog}: {exc}", file=sys.stderr)
-        return 1
+    with ServiceSession("monitor", keys, zenoh_config_from_args(args, rig)) as s:
+        s.track(s.session.declare_subscriber(keys.all, on_sample))
+        s.track(s.session.liveliness().declare_subscriber(keys.health_all, on_token, history=True))
+        fox = f", Foxglove on ws://{args.foxglove_host}:{view.port}" if view is not None else ""
+        print(f"{prog}: ready, watching {keys.all}{fox}", flush=True)
+        if args.snapshot_after is not None:
+            drain(time.monotonic() + args.snapshot_after)
+            print(render_text(model, now_s=time.time()), flush=True)
+            return 0
+        with Live(model.render(time.time()), refresh_per_second=args.refresh_hz, screen=False) as live:
+            while not stop.is_set():
+                drain(time.monotonic() + 1.0 / args.refresh_hz)
+                live.update(model.render(time.time()))
     return 0

@@ -110,14 +110,15 @@ def test_stale_state_and_a_finished_job(tmp_path):
 
 
 def test_monitor_live_snapshot(router, tmp_path):
-    mon = Proc(mannequin("monitor", "--connect", router, "--mode", "client", "--snapshot-after", "3"), "monitor",
-               tmp_path)
+    mon = Proc(mannequin("monitor", "--connect", router, "--mode", "client", "--snapshot-after", "3",
+                         "--foxglove", "0"), "monitor", tmp_path)
     try:
         _publish_until_exit(mon, router)
     finally:
         rc = mon.stop()
     assert rc == 0, mon.output
     assert "bridge: inactive" in mon.output and "3.50" in mon.output
+    assert "Foxglove on ws://127.0.0.1:" in mon.output
 
 
 def _publish_until_exit(mon: Proc, router: str) -> None:
