@@ -33,8 +33,7 @@ import zenoh
 from shared.config import DEFAULT_RIG, RigConfig, load_rig
 from shared.errors import ConfigError, MannequinError
 from shared.keys import Keys
-from shared.session import (DEFAULT_ROUTER_ENDPOINT, ServiceSession, make_zenoh_config, open_session,
-                            router_config)
+from shared.session import DEFAULT_ROUTER_ENDPOINT, ServiceSession, make_zenoh_config, open_session
 
 VIRTUAL_SERVICES = ("sim", "bridge", "scanner", "optimizer")
 REAL_SERVICES = ("bridge", "scanner", "optimizer")

@@ -5,7 +5,6 @@ from __future__ import annotations
 import io
 import os
 import signal
-import sys
 import threading
 
 import pytest
@@ -209,3 +208,16 @@ def test_log_files_roll_over(tmp_path):
     assert old.exists() and 10_000 <= old.stat().st_size < 10_200
     assert log.stat().st_size < 10_200
     assert "chatter done" in log.read_text() + old.read_text()
+
+
+def test_watcher_uses_the_zenoh_config_file(tmp_path):
+    """With --zenoh-config (the lab path) the launcher's own session reads the file, not --endpoint."""
+    from tests.deploy import lab
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    cfg = lab.derive("client.json5", tmp_path / "client.json5", {"tcp/mannequin-router.lab:7447": endpoint})
+    out = _Buf()
+    with _stack(tmp_path, [fake_spec("viafile", endpoint, tmp_path / "v.jsonl")], endpoint=endpoint,
+                zenoh_config=cfg, out=out) as stack:
+        assert stack.wait_ready(30), out.text()
+        assert "viafile" in stack.alive()
