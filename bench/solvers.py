@@ -12,6 +12,7 @@ Cases: core = gds, hybrid, incremental ×1.0/1.5/2.0 Δ, DFO-LS and Py-BOBYQA (s
 hybrid on that body); ablation = hybrid without ICP, without the normal term, with λ = 1; misaligned =
 hybrid on the target rotated 20° and shifted 5 cm; init = hybrid from 40 % and 80 % of full actuation;
 core_w0 = core with the normal term off (ϖ = 0). Any case name + "@w0" runs with ϖ = 0.
+Bodies reach_a/b/c are reachable targets: the simulated skin at known pressures (REACH_KPA).
 """
 
 from __future__ import annotations
@@ -73,13 +74,34 @@ def _waist_eta(ev, weights, rig) -> float:
     return float(ev.eta[sel].mean()) if sel.any() else float("nan")
 
 
+# Reachable targets: the simulated skin itself at known pressures (the solution is known).
+REACH_KPA = {"reach_a": [6.3, 4.6, 7.4, 5.7], "reach_b": [3.5, 8.0, 5.0, 2.5], "reach_c": [8.5, 3.0, 3.0, 7.0]}
+
+
+def load_target(body: str, rig):
+    """A bundled body's RoI mesh, or a reachable target (reach_a/b/c: the skin at REACH_KPA)."""
+    if body in REACH_KPA:
+        from shared.geometry import Mesh
+
+        v, t = SimPlant(rig, seed=999).skin_mesh(np.array(REACH_KPA[body]))
+        return Mesh(v.copy(), t.astype(np.int32), body)
+    return load_mesh(bodies_dir() / f"{body}_roi.ply")
+
+
 def solve_case(case: str, body: str, rig, out: Path, seed: int) -> dict:
+    row = _solve_case(case, body, rig, out, seed)
+    if body in REACH_KPA:
+        row["a_err_kpa"] = float(np.max(np.abs(np.array(row["a_opt_kpa"]) - REACH_KPA[body])))
+    return row
+
+
+def _solve_case(case: str, body: str, rig, out: Path, seed: int) -> dict:
     if case.endswith("@w0"):
         rig = msgspec.structs.replace(rig, optimizer=msgspec.structs.replace(rig.optimizer, normal_weight=0.0))
-        row = solve_case(case[:-3], body, rig, out, seed)
+        row = _solve_case(case[:-3], body, rig, out, seed)
         row["case"] = case
         return row
-    mesh = load_mesh(bodies_dir() / f"{body}_roi.ply")
+    mesh = load_target(body, rig)
     plant = TimedPlant(SimPlant(rig, seed=seed))
     full = rig.max_kpa()
     kw: dict = {}
@@ -219,6 +241,8 @@ def cmd_table(args) -> int:
             note.append("pose error vs truth {:.1f}° {:.1f} mm".format(*r["pose_error_vs_truth"]))
         if r.get("pose_bound_hit"):
             note.append("bound hit")
+        if "a_err_kpa" in r:
+            note.append(f"max pressure error {r['a_err_kpa']:.2f} kPa")
         if "budget" in r:
             note.append(f"budget {r['budget']}")
         if not r["trials_inside_limits"]:
