@@ -20,6 +20,10 @@ from scipy.spatial.transform import Rotation
 from shared.geometry import invert_transform, pose_delta, transform_points
 
 POSE_MODES = ("free", "bounded", "fixed")
+# "auto" alignment takes the coarse pose only beyond this rotation (and twice the pose bound): a body
+# larger than the core also "fits better" when slid into it, tilted by a few degrees (dev_04: 6.8°,
+# 43 mm), which is exactly what the bounded mode must not do.
+AUTO_MIN_ROTATION_DEG = 10.0
 
 
 @dataclass(frozen=True)
@@ -95,9 +99,9 @@ class PoseEstimator:
         """Global start for a target far off: multi-start ICP from a grid of rotations (deterministic).
 
         ``rule``: "given" keeps the given frame; "coarse" takes the best multi-start result; "auto"
-        takes it only if it rotates the target by more than the pose bound (a target in a wrong
-        frame), because a translation alone cannot be told apart from a larger body sinking into the
-        core, which the bounded mode exists to prevent.
+        takes it only if it rotates the target by more than AUTO_MIN_ROTATION_DEG and twice the pose
+        bound (a target in a wrong frame), because a translation or a small tilt cannot be told apart
+        from a larger body sinking into the core, which the bounded mode exists to prevent.
         """
         if self.mode == "fixed" or rule == "given":
             return self.pose
@@ -116,7 +120,8 @@ class PoseEstimator:
         rot_deg, _ = pose_delta(pose @ invert_transform(self.pose))
         # Trust a large rotation only if it fits well and clearly better than the given frame: a
         # target unlike the current (e.g. unpressurised) skin can fit badly under any rotation.
-        take = rule == "coarse" or (rot_deg > self.bound_deg and fit >= max(0.5, f0 + 0.05))
+        take = rule == "coarse" or (rot_deg > max(AUTO_MIN_ROTATION_DEG, 2.0 * self.bound_deg)
+                                    and fit >= max(0.5, f0 + 0.05))
         new = pose if take else self.pose
         self.history.append(IcpRecord(self.pose.copy(), new.copy(), f0, r0, fit if take else f0,
                                       rmse if take else r0, False, "coarse"))
