@@ -390,6 +390,8 @@ class GdsSolver(Solver):
         while self.steps < self.options.max_steps:
             a = self.base.a_kpa
             step = -self.options.broyden_lambda * (h @ self.base_eval.d)
+            # A chamber at a limit that the step pushes further out stays put; the others still move.
+            step[((a >= self.hi) & (step > 0)) | ((a <= self.lo) & (step < 0))] = 0.0
             if not np.any(step):
                 return
             frac = min(1.0, self._max_step(a, step))  # keep the whole trial inside the limits
