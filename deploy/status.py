@@ -24,11 +24,64 @@ def build_parser(prog: str = "mannequin status") -> argparse.ArgumentParser:
     return p
 
 
-def report(names: list[str], rig: str, out=sys.stdout) -> None:
+STATUS_KEYS = {"sim": "sim_status", "bridge": "bridge_status", "scanner": "scanner_status",
+               "optimizer": "optimizer_status"}
+
+
+def health_line(service: str, info: dict) -> str:
+    """One line of what matters most about a service, from its status reply."""
+    if service == "bridge":
+        faults = ", ".join(info.get("faults", {})) or "none"
+        sp = info.get("setpoint_kpa") or []
+        return f"mode {info.get('mode')}, faults {faults}, setpoint {[round(x, 2) for x in sp]} kPa"
+    if service == "scanner":
+        return (f"{info.get('source')} at {info.get('rate_achieved_hz', 0):.1f}/{info.get('rate_hz', 0):g} Hz, "
+                f"drops {info.get('drops', 0)}" + (f", last error: {info['last_error']}" if info.get("last_error")
+                                                     else ""))
+    if service == "sim":
+        tp = info.get("true_pressure_kpa") or []
+        return f"true pressure {[round(x, 2) for x in tp]} kPa, {info.get('solves', 0)} skin solves"
+    if service == "optimizer":
+        job = info.get("job")
+        if not job:
+            return "idle"
+        return f"job {job['job_id']} {job['state']}, {job['actuations']} actuations, mean error " \
+               f"{job['mean_err_mm'] if job['mean_err_mm'] is None else round(job['mean_err_mm'], 2)} mm"
+    return ""
+
+
+def service_health(session, keys: Keys, names: list[str], timeout_s: float) -> dict[str, str]:
+    """Ask each present service with a status key for its status; a silent one says so."""
+    from shared import messages as msg
+    from shared.errors import PayloadError
+
+    out = {}
+    for name in names:
+        attr = STATUS_KEYS.get(name)
+        if attr is None:
+            continue
+        replies = list(session.get(getattr(keys, attr), timeout=timeout_s))
+        ok = [r.ok for r in replies if r.ok is not None]
+        if not ok:
+            out[name] = "present, but its status query got no answer"
+            continue
+        try:
+            out[name] = health_line(name, msg.decode(ok[0].payload.to_bytes(), msg.ServiceStatus).info)
+        except PayloadError as exc:
+            out[name] = f"bad status reply: {exc}"
+    return out
+
+
+def report(names: list[str], rig: str, health: dict[str, str] | None = None, out=sys.stdout) -> None:
+    health = health or {}
     print(f"rig {rig!r}: {len(names)} service(s) present", file=out)
+    width = max(len(n) for n in set(KNOWN_SERVICES) | set(names))
     for service in sorted(set(KNOWN_SERVICES) | set(names)):
         mark = "up  " if service in names else "--  "
-        print(f"  {mark}{service}", file=out)
+        line = f"  {mark}{service:<{width}}"
+        if service in health:
+            line += f"  {health[service]}"
+        print(line.rstrip(), file=out)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -41,11 +94,12 @@ def main(argv: list[str] | None = None) -> int:
             router = open_session(router_config())
         with ServiceSession("status", keys, zenoh_config_from_args(args, rig)) as s:
             names = [n for n in services_present(s.session, keys, args.timeout) if n != "status"]
+            health = service_health(s.session, keys, names, max(args.timeout, 2.0))
     except MannequinError as exc:
         print(f"mannequin status: {exc}", file=sys.stderr)
         return 1
     finally:
         if router is not None:
             router.close()
-    report(names, rig.name)
+    report(names, rig.name, health)
     return 0

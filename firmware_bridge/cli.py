@@ -48,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"mannequin bridge: ready, rig {rig.name}, port {rig.serial.port}, {rig.control.rate_hz:g} Hz, "
           f"{rig.k} chambers", flush=True)
     try:
-        stop.wait()
+        while not stop.wait(0.5):  # an untimed wait may never run the SIGTERM handler
+            pass
     finally:
         service.close()
     return 0

@@ -19,31 +19,30 @@ from rich.table import Table
 from shared import messages as msg
 from shared.config import RigConfig, load_rig
 from shared.errors import GeometryError, MannequinError, PayloadError
-from shared.geometry import Mesh, bodies_dir, load_mesh
+from shared.geometry import Mesh, load_mesh
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
 
-
-def resolve_target(name_or_path: str) -> Path:
-    """A mesh path, or a bundled body name (``dev_01`` → data/bodies/dev_01_roi.ply)."""
-    p = Path(name_or_path)
-    if p.exists() or p.suffix:
-        return p
-    for candidate in (bodies_dir() / f"{name_or_path}_roi.ply", bodies_dir() / f"{name_or_path}.ply"):
-        if candidate.exists():
-            return candidate
-    known = sorted(f.name[:-8] for f in bodies_dir().glob("*_roi.ply"))
-    raise GeometryError(f"{name_or_path!r} is neither a mesh file nor a bundled body ({', '.join(known)})")
+from .cli import resolve_target
 
 
 def request(session: zenoh.Session, keys: Keys, req, timeout_s: float = 30.0) -> msg.JobReply:
-    """Send one job request and return the reply; MannequinError if the optimizer does not answer."""
-    for r in session.get(keys.optimizer_jobs, payload=msg.encode(req), timeout=timeout_s,
-                         congestion_control=zenoh.CongestionControl.BLOCK):
-        if r.ok is None:
-            raise MannequinError(f"optimizer error: {r.err.payload.to_bytes().decode(errors='replace')}")
-        return msg.decode(r.ok.payload.to_bytes(), msg.JobReply)
-    raise MannequinError("no optimizer service answered on optimizer/jobs (is `mannequin optimizer` running?)")
+    """Send one job request and return the reply; MannequinError if the optimizer does not answer.
+
+    A query sent before the routes to a just-started optimizer are known comes back empty at once:
+    it is sent again until ``timeout_s`` has passed.
+    """
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        for r in session.get(keys.optimizer_jobs, payload=msg.encode(req), timeout=max(min(left, 30.0), 0.1),
+                             congestion_control=zenoh.CongestionControl.BLOCK):
+            if r.ok is None:
+                raise MannequinError(f"optimizer error: {r.err.payload.to_bytes().decode(errors='replace')}")
+            return msg.decode(r.ok.payload.to_bytes(), msg.JobReply)
+        if time.monotonic() >= deadline:
+            raise MannequinError("no optimizer service answered on optimizer/jobs (is `mannequin optimizer` running?)")
+        time.sleep(0.2)
 
 
 def progress_row(p: msg.JobProgress) -> list[str]:

@@ -13,6 +13,7 @@ import time
 from dataclasses import dataclass
 from typing import Callable
 
+import msgspec
 import numpy as np
 
 from shared import messages as msg
@@ -21,12 +22,11 @@ from shared.errors import MannequinError
 from shared.geometry import Mesh
 from shared.units import now_ns
 
-from .objective import Objective, Target
 from .plant import Plant
-from .pose import PoseEstimator
+from .report import job_result, write_report
 from .runlog import JobSpec, RunFolder
 from .sampling import Sampler
-from .solvers import Record, Solver, SolveResult, SolverOptions, make_solver, observe, replay
+from .solvers import SOLVERS, Record, Solver, SolverOptions, observe, replay, setup_solver
 
 
 class JobError(MannequinError):
@@ -39,32 +39,23 @@ class SolveSetup:
 
     solver: Solver
     sampler: Sampler
-    target: Target
 
 
 def build_solve(rig: RigConfig, target_mesh: Mesh, solver_name: str = "hybrid", options: dict | None = None,
                 initial_kpa=None, max_steps: int | None = None, pose_mode: str | None = None) -> SolveSetup:
-    """Sampler, target, objective, pose estimator and solver for one job, from the rig's [optimizer]."""
-    opt = rig.optimizer
+    """The same solver set-up as ``mannequin solve`` (``solvers.setup_solver``), with the job's options checked."""
     known = {f.name for f in dataclasses.fields(SolverOptions)}
     unknown = sorted(set(options or {}) - known)
     if unknown:
         raise JobError(f"unknown solver option(s) {unknown}; known: {sorted(known)}")
+    if solver_name not in SOLVERS:
+        raise JobError(f"solver {solver_name!r} is not one of {SOLVERS}")
     try:
-        sopts = SolverOptions.from_config(opt, **{**(options or {}), "max_steps": max_steps})
-    except TypeError as exc:
-        raise JobError(f"bad solver options: {exc}") from None
-    sampler = Sampler(rig.roi)
-    target = Target(target_mesh)
-    objective = Objective(target, rig.chambers, sampler.grid_uv, opt.normal_weight)
-    mode = pose_mode or opt.pose_mode
-    pose = PoseEstimator.for_target(target, mode=mode, bound_deg=opt.pose_bound_deg, bound_mm=opt.pose_bound_mm)
-    a0 = np.zeros(rig.k) if initial_kpa is None else np.asarray(initial_kpa, np.float64)
-    try:
-        solver = make_solver(solver_name, objective, pose, rig.min_kpa(), rig.max_kpa(), a0, sopts)
-    except ValueError as exc:
-        raise JobError(str(exc)) from None
-    return SolveSetup(solver, sampler, target)
+        solver, sampler = setup_solver(rig, target_mesh, solver=solver_name, pose_mode=pose_mode,
+                                       initial_kpa=initial_kpa, **{**(options or {}), "max_steps": max_steps})
+    except (TypeError, ValueError) as exc:
+        raise JobError(f"cannot set up the solver: {exc}") from None
+    return SolveSetup(solver, sampler)
 
 
 def progress_message(job_id: str, rec: Record) -> msg.JobProgress:
@@ -74,20 +65,10 @@ def progress_message(job_id: str, rec: Record) -> msg.JobProgress:
                            pose=[float(x) for x in np.asarray(rec.pose).ravel()])
 
 
-def result_message(job_id: str, res: SolveResult | None, *, state: str, solver: str, wall_s: float, run_dir: str,
-                   reason: str = "") -> msg.JobResult:
-    if res is None:
-        return msg.JobResult(job_id=job_id, state=state, solver=solver, actuations=0, steps=0, wall_s=wall_s,
-                             reason=reason, run_dir=run_dir)
-    return msg.JobResult(
-        job_id=job_id, state=state, solver=solver, actuations=res.actuations, steps=res.steps,
-        broyden_steps=res.broyden_steps, a_opt_kpa=[float(x) for x in res.a_opt_kpa],
-        pose=[float(x) for x in np.asarray(res.pose).ravel()], pose_mode=res.pose_mode,
-        pose_bound_hit=res.pose_bound_hit, mean_err_mm=res.mean_err_mm, max_err_mm=res.max_err_mm,
-        mean_err_given_frame_mm=res.given_frame.mean_err_mm, max_err_given_frame_mm=res.given_frame.max_err_mm,
-        D=res.D, D_history=[float(r.D) for r in res.history],
-        mean_err_history_mm=[float(r.mean_err_mm) for r in res.history], wall_s=wall_s,
-        reason=reason or res.reason, run_dir=run_dir)
+def empty_result(job_id: str, *, state: str, solver: str, wall_s: float, run_dir: str, reason: str) -> msg.JobResult:
+    """The result of a job that ended before its first measurement."""
+    return msg.JobResult(job_id=job_id, state=state, solver=solver, actuations=0, steps=0, wall_s=wall_s,
+                         reason=reason, run_dir=run_dir)
 
 
 class Job:
@@ -95,12 +76,13 @@ class Job:
 
     def __init__(self, rig: RigConfig, spec: JobSpec, target: Mesh, run: RunFolder, plant: Plant,
                  on_progress: Callable[[msg.JobProgress], None] | None = None,
-                 on_note: Callable[[str], None] | None = None):
+                 on_note: Callable[[str], None] | None = None, figures: bool = True):
         self.rig, self.spec, self.run_folder, self.plant = rig, spec, run, plant
         self.setup = build_solve(rig, target, spec.solver, spec.options, spec.initial_kpa, spec.max_steps,
                                  spec.pose_mode)
         self.on_progress = on_progress or (lambda p: None)
         self.on_note = on_note or (lambda s: None)
+        self.figures = figures  # the report's PNGs (error map, convergence, pressures) in the run folder
         self._cancel = threading.Event()
         self.state = "queued"
         self.message = ""
@@ -142,8 +124,6 @@ class Job:
 
     def run(self) -> msg.JobResult:
         """Ask/actuate/tell until the solver finishes, the job is cancelled or the rig fails."""
-        from .plant import PlantError  # noqa: F401  (documented failure type of plants)
-
         t0 = time.monotonic()
         self.state = "running"
         state, reason = "done", ""
@@ -162,14 +142,21 @@ class Job:
             safe = getattr(self.plant, "safe_stop", None)
             if callable(safe):
                 reason += f"; {safe()}"
-        res = None
-        if self.solver.history:
-            res = self.solver.result()
+        wall_s = time.monotonic() - t0
         self.state = state
         self.ended_ns = now_ns()
-        self.result = result_message(self.spec.job_id, res, state=state, solver=self.spec.solver,
-                                     wall_s=time.monotonic() - t0, run_dir=str(self.run_folder.path), reason=reason)
-        self.message = reason or (res.reason if res else "")
-        self.run_folder.write_result(msg.to_builtins(self.result) | {"replayed_actuations": self.replayed,
-                                                                     "target": self.spec.target_name})
+        run_dir = str(self.run_folder.path)
+        extra = {"replayed_actuations": self.replayed, "target": self.spec.target_name}
+        if self.solver.history:
+            res = self.solver.result()
+            reason = reason or res.reason
+            self.result = msgspec.structs.replace(
+                job_result(res, job_id=self.spec.job_id, wall_s=wall_s, run_dir=run_dir, state=state), reason=reason)
+            write_report(self.run_folder.path, res, job_id=self.spec.job_id, wall_s=wall_s, state=state,
+                         chamber_names=self.rig.chamber_names, extra=extra | {"reason": reason}, figures=self.figures)
+        else:
+            self.result = empty_result(self.spec.job_id, state=state, solver=self.spec.solver, wall_s=wall_s,
+                                       run_dir=run_dir, reason=reason)
+            self.run_folder.write_result(msg.to_builtins(self.result) | extra)
+        self.message = reason
         return self.result

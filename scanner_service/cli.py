@@ -71,7 +71,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         service.start()
         print(f"mannequin scanner: ready, rig {rig.name}, source {service.source.description()}", flush=True)
-        stop.wait()
+        while not stop.wait(0.5):  # an untimed wait may never run the SIGTERM handler
+            pass
     finally:
         service.close()
     return 0

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 import threading
+import time
 from pathlib import Path
 from typing import Iterable
 
@@ -122,14 +123,30 @@ class ServiceSession:
 
 
 def services_present(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0) -> list[str]:
-    """Names of the services whose liveliness token of this rig is alive, sorted."""
-    names = set()
-    for reply in session.liveliness().get(keys.health_all, timeout=timeout_s):
-        if reply.ok is not None:
+    """Names of the services whose liveliness token of this rig is alive, sorted.
+
+    Listens for ``timeout_s`` with a history subscriber instead of one liveliness query: a session
+    opened a moment ago may not have its routes yet, and a query sent then comes back empty at once.
+    """
+    names: set[str] = set()
+    sub = session.liveliness().declare_subscriber(keys.health_all, history=True)
+    try:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline:
+            sample = sub.try_recv()
+            if sample is None:
+                time.sleep(0.01)
+                continue
             try:
-                names.add(keys.service_of_health_key(str(reply.ok.key_expr)))
+                name = keys.service_of_health_key(str(sample.key_expr))
             except ValueError:
                 continue
+            if sample.kind == zenoh.SampleKind.PUT:
+                names.add(name)
+            else:
+                names.discard(name)
+    finally:
+        sub.undeclare()
     return sorted(names)
 
 

@@ -40,9 +40,28 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def surface_message(seq: int, snap: WorldSnapshot, name: str) -> msg.SimSurface:
-    mesh = msg.MeshData(vertices=msg.NDArray.from_numpy(snap.vertices_m),
-                        triangles=msg.NDArray.from_numpy(np.asarray(snap.triangles, np.int32)), name=name)
+def core_in_view(rig, model, margin_m: float = 0.05) -> tuple[np.ndarray, np.ndarray]:
+    """The part of the rigid core near the scanner's crop box (vertices, triangles re-indexed).
+
+    A scanner sees the core wherever the skin patch does not cover it (e.g. beside the slim
+    waist); without it the scan has no data there and the surface fit extrapolates.
+    """
+    v, t = (np.asarray(a) for a in model.core_mesh())
+    lo = np.asarray(rig.scanner.crop_min_m) - margin_m
+    hi = np.asarray(rig.scanner.crop_max_m) + margin_m
+    keep = np.all((v[t] >= lo) & (v[t] <= hi), axis=(1, 2))
+    t = t[keep]
+    used, inverse = np.unique(t, return_inverse=True)
+    return np.asarray(v[used], np.float64), inverse.reshape(t.shape).astype(np.int32)
+
+
+def surface_message(seq: int, snap: WorldSnapshot, name: str,
+                    core: tuple[np.ndarray, np.ndarray] | None = None) -> msg.SimSurface:
+    """The visible surface: the skin, and the core where it shows (the skin is never inside the core)."""
+    v, t = snap.vertices_m, np.asarray(snap.triangles, np.int32)
+    if core is not None:
+        v, t = np.vstack((v, core[0])), np.vstack((t, core[1] + len(snap.vertices_m)))
+    mesh = msg.MeshData(vertices=msg.NDArray.from_numpy(v), triangles=msg.NDArray.from_numpy(t), name=name)
     return msg.SimSurface(seq=seq, stamp_ns=now_ns(), mesh=mesh,
                           pressure_kpa=[float(x) for x in snap.pressure_kpa], settled=snap.settled)
 
@@ -59,12 +78,13 @@ class SimService:
         self.q_surface = session.track(s.declare_queryable(self.keys.sim_surface))
         self.q_status = session.track(s.declare_queryable(self.keys.sim_status))
         self.seq = 0
+        self.core = core_in_view(rig, world.model)
         self.last: msg.SimSurface | None = None
         self.overruns = 0
 
     def tick(self) -> None:
         snap = self.world.update(self.emu.true_pressures_kpa(), time.monotonic())
-        self.last = surface_message(self.seq, snap, "skin")
+        self.last = surface_message(self.seq, snap, "skin+core", self.core)
         self.pub.put(msg.encode(self.last))
         self.seq += 1
 

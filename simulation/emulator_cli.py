@@ -53,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     print(f"mannequin emulator: ready, pty {emu.pty_path} linked at {emu.link_path}, {rig.k} channels, "
           f"time scale {emu.time_scale:g}", flush=True)
     try:
-        stop.wait()
+        while not stop.wait(0.5):  # an untimed wait may never run the SIGTERM handler
+            pass
     finally:
         emu.stop()
         if session is not None:

@@ -67,11 +67,13 @@ def test_job_requests_dispatch_on_their_tag():
 
 
 def test_arrays_decode_without_a_copy():
-    frame = m.decode(m.encode(cloud(1000)), m.CloudFrame)
+    payload = m.encode(cloud(1000))
+    frame = m.decode(payload, m.CloudFrame)
     pts = frame.points_np()
     assert pts.dtype == np.float32 and pts.shape == (1000, 3)
     assert not pts.flags.writeable  # a view on the received bytes
-    assert pts.base is frame.points.data or pts.base.base is frame.points.data
+    assert frame.points.data.obj is payload  # ... of the payload itself, not of a copy
+    assert np.shares_memory(pts, np.frombuffer(payload, np.uint8))
 
 
 def test_big_endian_and_non_contiguous_arrays_are_normalised():

@@ -7,6 +7,9 @@ than real time (tests/e2e/stack.py says how).
 
 from __future__ import annotations
 
+import json
+import re
+import subprocess
 import threading
 import time
 
@@ -14,7 +17,8 @@ import numpy as np
 import pytest
 import zenoh
 
-from optimizer_service.client import resolve_target
+from optimizer_service.cli import resolve_target
+from optimizer_service.client import request
 from optimizer_service.runlog import RunFolder
 from shared import messages as msg
 from shared.config import ZenohConfig, load_rig
@@ -26,6 +30,7 @@ from tests.support import Proc, free_tcp_port, mannequin, wait_until
 
 pytestmark = pytest.mark.slow
 TARGET = "dev_01"
+RESULTS: dict = {}  # the first test's result, for the in-process comparison
 
 
 @pytest.fixture(scope="module")
@@ -89,10 +94,8 @@ class Progress:
         self.sub.undeclare()
 
 
-def ask(session, keys, request, timeout_s: float = 30.0) -> msg.JobReply:
-    replies = list(session.get(keys.optimizer_jobs, payload=msg.encode(request), timeout=timeout_s))
-    assert replies and replies[0].ok is not None, "no reply from the optimizer"
-    return msg.decode(replies[0].ok.payload.to_bytes(), msg.JobReply)
+def ask(session, keys, request_msg, timeout_s: float = 30.0) -> msg.JobReply:
+    return request(session, keys, request_msg, timeout_s)
 
 
 def submit(session, keys, **kw) -> msg.JobReply:
@@ -118,17 +121,41 @@ def test_a_job_drives_the_rig_towards_the_target(stack, client, keys, progress):
     assert res.state == "done", res.reason
     steps = [p for p in progress.of(job_id) if isinstance(p, msg.JobProgress)]
     assert len(steps) == res.actuations > 5
-    assert res.D < steps[0].D and res.mean_err_mm < steps[0].mean_err_mm  # the rig moved towards the target
+    assert res.D < steps[0].D  # the rig moved towards the target (D is what the solver minimises)
     assert np.any(np.asarray(res.a_opt_kpa) > 0.5)
     rig = load_rig(stack.rig_path)
     assert all(rig.min_kpa()[i] <= a <= rig.max_kpa()[i] for p in steps for i, a in enumerate(p.a_kpa))
     run = RunFolder(res.run_dir)
     assert len(run.actuations()) == res.actuations and run.result()["state"] == "done"
-    pytest.e2e_mean_err_mm = res.mean_err_mm  # for the in-process comparison below
+    RESULTS["e2e"] = res
+
+    out = subprocess.run(mannequin("status", "--rig", str(stack.rig_path), "--connect", stack.endpoint),
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    assert "4 service(s) present" in out.stdout
+    assert re.search(r"up  bridge\s+mode active, faults none", out.stdout), out.stdout
+    assert re.search(r"up  optimizer\s+job .* done", out.stdout), out.stdout
+
+
+def test_the_distributed_rig_reaches_what_the_in_process_solve_reaches(stack, tmp_path):
+    e2e = RESULTS.get("e2e")
+    if e2e is None:
+        pytest.skip("needs the result of test_a_job_drives_the_rig_towards_the_target")
+    out = subprocess.run(mannequin("solve", TARGET, "--rig", str(stack.rig_path), "--max-steps", "2", "--out",
+                                   str(tmp_path / "solve"), "--no-figures"),
+                         capture_output=True, text=True, timeout=600)
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    inproc = json.loads((tmp_path / "solve" / "result.json").read_text())
+    assert inproc["state"] == "done"
+    assert e2e.mean_err_mm <= 1.5 * inproc["mean_err_mm"], (e2e.mean_err_mm, inproc["mean_err_mm"])
+
+
+# Above the skin's opening pressure every probe sees a response at once: shorter jobs for the fault tests.
+OPEN = [3.0, 3.0, 3.0, 3.0]
 
 
 def test_kill_9_mid_job_then_resume_repeats_no_finished_actuation(stack, client, keys, progress):
-    reply = submit(client, keys, max_steps=1)
+    reply = submit(client, keys, max_steps=1, initial_kpa=OPEN)
     assert reply.ok, reply.reason
     job_id = reply.job.job_id
     wait_until(lambda: progress.actuations(job_id) >= 3, 200, "three actuations")
@@ -152,7 +179,7 @@ def test_kill_9_mid_job_then_resume_repeats_no_finished_actuation(stack, client,
 
 
 def test_scanner_restart_pauses_the_job_which_then_continues(stack, client, keys, progress):
-    reply = submit(client, keys, max_steps=1)
+    reply = submit(client, keys, max_steps=1, initial_kpa=OPEN)
     assert reply.ok, reply.reason
     job_id = reply.job.job_id
     wait_until(lambda: progress.actuations(job_id) >= 2, 200, "two actuations")
@@ -166,7 +193,7 @@ def test_scanner_restart_pauses_the_job_which_then_continues(stack, client, keys
 
 
 def test_estop_mid_job_fails_it_safely_and_absent_services_are_named(stack, client, keys, progress):
-    reply = submit(client, keys, max_steps=2)
+    reply = submit(client, keys, max_steps=2, initial_kpa=OPEN)
     assert reply.ok, reply.reason
     job_id = reply.job.job_id
     wait_until(lambda: progress.actuations(job_id) >= 2, 200, "two actuations")
