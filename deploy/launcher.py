@@ -34,6 +34,7 @@ from shared.config import DEFAULT_RIG, RigConfig, load_rig
 from shared.errors import ConfigError, MannequinError
 from shared.keys import Keys
 from shared.session import DEFAULT_ROUTER_ENDPOINT, ServiceSession, make_zenoh_config, open_session
+from shared.lifecycle import stop_on_signals
 
 VIRTUAL_SERVICES = ("sim", "bridge", "scanner", "optimizer")
 REAL_SERVICES = ("bridge", "scanner", "optimizer")
@@ -498,9 +499,7 @@ def main(argv: list[str] | None = None) -> int:
     except MannequinError as exc:
         print(f"mannequin up: {exc}", file=sys.stderr)
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         stack.start()
     except MannequinError as exc:

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import argparse
 import queue
-import signal
 import sys
 import threading
 import time
@@ -28,6 +27,7 @@ from shared.config import RigConfig, load_rig
 from shared.errors import MannequinError, PayloadError
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
+from shared.lifecycle import stop_on_signals
 
 KNOWN_SERVICES = ("sim", "bridge", "scanner", "optimizer")
 SPARK = "▁▂▃▄▅▆▇█"
@@ -230,9 +230,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (0.1 <= args.refresh_hz <= 60):
         print(f"{prog}: --refresh-hz must be within 0.1..60, got {args.refresh_hz}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     view = None
     try:
         rig = load_rig(args.rig)

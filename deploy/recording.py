@@ -11,9 +11,7 @@ from __future__ import annotations
 
 import argparse
 import queue
-import signal
 import sys
-import threading
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,6 +28,7 @@ from shared.config import load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
+from shared.lifecycle import stop_on_signals
 
 MESSAGE_ENCODING = "msgpack"
 LIVELINESS_ENCODING = "zenoh-liveliness"
@@ -146,9 +145,7 @@ def _record_parser() -> argparse.ArgumentParser:
 def record_main(argv: list[str] | None = None) -> int:
     args = _record_parser().parse_args(argv)
     prog = "mannequin record"
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     inbox: queue.Queue[Record] = queue.Queue()  # Zenoh callbacks only enqueue; the file is ours
 
     def on_sample(sample: zenoh.Sample) -> None:
@@ -217,9 +214,7 @@ def replay_main(argv: list[str] | None = None) -> int:
     if args.speed < 0 or args.speed != args.speed:
         print(f"{prog}: --speed must be >= 0, got {args.speed}", file=sys.stderr)
         return 2
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         rig = load_rig(args.rig)
         src_keys = Keys(rig.name)

@@ -4,12 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
-import signal
 import sys
-import threading
 
 from shared.errors import MannequinError
 from shared.session import DEFAULT_ROUTER_ENDPOINT, make_zenoh_config, open_session
+from shared.lifecycle import stop_on_signals, wait_until_stopped
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -41,14 +40,11 @@ def main(argv: list[str] | None = None) -> int:
     except MannequinError as exc:
         print(f"mannequin router: {exc}", file=sys.stderr)
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     print(f"mannequin router: ready, zid {session.zid()}, listening on {', '.join(_listening(conf, listen))}",
           flush=True)
     # Wait with a timeout: a SIGTERM taken by one of Zenoh's threads only sets a flag, and the main
     # thread runs the handler when it next wakes (an untimed wait missed 1 in 5 parent-death signals).
-    while not stop.wait(0.5):
-        pass
+    wait_until_stopped(stop)
     session.close()
     return 0

@@ -3,9 +3,7 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 
 import msgspec
 
@@ -13,6 +11,7 @@ from shared.config import load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
+from shared.lifecycle import stop_on_signals, wait_until_stopped
 
 from .service import BridgeService
 
@@ -41,15 +40,12 @@ def main(argv: list[str] | None = None) -> int:
     except MannequinError as exc:
         print(f"mannequin bridge: {exc}", file=sys.stderr)
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     service = BridgeService(rig, session).start()
     print(f"mannequin bridge: ready, rig {rig.name}, port {rig.serial.port}, {rig.control.rate_hz:g} Hz, "
           f"{rig.k} chambers", flush=True)
     try:
-        while not stop.wait(0.5):  # an untimed wait may never run the SIGTERM handler
-            pass
+        wait_until_stopped(stop)
     finally:
         service.close()
     return 0

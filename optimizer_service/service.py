@@ -10,7 +10,6 @@ thread, never answered inside a Zenoh callback.
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import uuid
@@ -25,6 +24,7 @@ from shared.geometry import Mesh, load_mesh
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
 from shared.units import now_ns
+from shared.lifecycle import stop_on_signals
 
 from .jobs import Job
 from .runlog import JobSpec, RunFolder
@@ -200,9 +200,7 @@ def main(argv: list[str] | None = None) -> int:
     except (MannequinError, OSError) as exc:
         print(f"mannequin optimizer: {exc}", file=sys.stderr)
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     print(f"mannequin optimizer: ready, rig {rig.name!r}, run folders in {run_root}", flush=True)
     try:
         service.serve(stop)

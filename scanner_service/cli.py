@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 
 from shared.config import load_rig
 from shared.errors import MannequinError
 from shared.session import add_zenoh_arguments, zenoh_config_from_args
+from shared.lifecycle import stop_on_signals, wait_until_stopped
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,14 +64,11 @@ def main(argv: list[str] | None = None) -> int:
     except MannequinError as exc:
         print(f"mannequin scanner: {exc}", file=sys.stderr)
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     try:
         service.start()
         print(f"mannequin scanner: ready, rig {rig.name}, source {service.source.description()}", flush=True)
-        while not stop.wait(0.5):  # an untimed wait may never run the SIGTERM handler
-            pass
+        wait_until_stopped(stop)
     finally:
         service.close()
     return 0

@@ -9,7 +9,6 @@ published on ``sim/surface`` for the scanner service's virtual source. ``sim/sur
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
 import threading
 import time
@@ -23,6 +22,7 @@ from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
 from shared.units import now_ns
+from shared.lifecycle import stop_on_signals
 
 from .emulator import Emulator
 from .rig import VirtualWorld, WorldSnapshot
@@ -149,9 +149,7 @@ def main(argv: list[str] | None = None) -> int:
         if session is not None:
             session.close()
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     print(f"mannequin sim: ready, pty {emu.pty_path} linked at {emu.link_path}, {world.model.n_nodes} skin nodes, "
           f"{rig.k} chambers, skin lag x{rig.simulation.time_scale:g}, pneumatics x{emu.time_scale:g}", flush=True)
     try:

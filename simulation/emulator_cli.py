@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import signal
 import sys
-import threading
 
 from shared.config import load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
+from shared.lifecycle import stop_on_signals, wait_until_stopped
 
 from .emulator import Emulator
 
@@ -47,14 +46,11 @@ def main(argv: list[str] | None = None) -> int:
         if session is not None:
             session.close()
         return 1
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = stop_on_signals()
     print(f"mannequin emulator: ready, pty {emu.pty_path} linked at {emu.link_path}, {rig.k} channels, "
           f"time scale {emu.time_scale:g}", flush=True)
     try:
-        while not stop.wait(0.5):  # an untimed wait may never run the SIGTERM handler
-            pass
+        wait_until_stopped(stop)
     finally:
         emu.stop()
         if session is not None:
