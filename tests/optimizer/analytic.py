@@ -1,4 +1,6 @@
-"""Test double: an analytic plant, standing in for the skin model + virtual scanner in algorithm tests.
+"""Test double: an analytic plant for fast algorithm tests (SimPlant, the real skin model + virtual
+scanner, is tested in test_sim_plant.py; this one was written before they landed and stays because a
+whole solve on it takes about a second).
 
 It is not physics: a smooth, nonlinear, coupled height field z(x, y; a) over a torso-like base with
 one bump per chamber footprint, a flat response below an opening pressure (the pre-tensioned skin

@@ -48,3 +48,19 @@ def test_solve_rejects_bad_input_with_one_clear_error(tmp_path):
     p = _solve(str(bad), "--out", str(tmp_path / "x"))
     assert p.returncode == 2 and "bad.ply" in p.stderr
     assert not (tmp_path / "x").exists()
+
+
+def test_sigint_finishes_the_actuation_and_writes_a_cancelled_report(tmp_path):
+    import signal
+
+    from tests.support import Proc
+
+    out = tmp_path / "run"
+    proc = Proc(mannequin("solve", "dev_03", "--nodes", "400", "--out", str(out)), "solve", tmp_path)
+    proc.wait_for(r"#\s+3 step", 120)
+    proc.signal(signal.SIGINT)
+    assert proc.popen.wait(60) == 0, proc.output
+    data = json.loads((out / "result.json").read_text())
+    assert data["state"] == "cancelled" and data["reason"] == "stopped"
+    assert data["actuations"] >= 3 and len(data["history"]) == data["actuations"]
+    proc.stop()

@@ -13,7 +13,7 @@ from optimizer_service.plant import LimitError
 from optimizer_service.pose import PoseEstimator
 from optimizer_service.sampling import Sampler
 from optimizer_service.solvers import (ReplayMismatch, SolverOptions, broyden_inverse_update, make_solver,
-                                       observe, pinv_guarded, replay, run)
+                                       pinv_guarded, replay, run)
 from shared.config import load_rig
 from tests.optimizer.analytic import OPENING_KPA, AnalyticPlant, AnalyticSurface
 
