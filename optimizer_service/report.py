@@ -8,7 +8,15 @@ from pathlib import Path
 import numpy as np
 
 from optimizer_service.solvers import SolveResult
-from shared.messages import JobResult, to_builtins
+from shared.messages import JobProgress, JobResult, to_builtins
+
+
+def progress_message(rec, *, job_id: str, stamp_ns: int) -> JobProgress:
+    """The ``optimizer/progress`` message of one actuation record (for the job service)."""
+    return JobProgress(job_id=job_id, stamp_ns=int(stamp_ns), actuation=rec.actuation, step=rec.step, kind=rec.kind,
+                       a_kpa=[float(x) for x in rec.a_kpa], D=float(rec.D), mean_err_mm=float(rec.mean_err_mm),
+                       max_err_mm=float(rec.max_err_mm), d=[float(x) for x in rec.d],
+                       pose=[float(x) for x in np.asarray(rec.pose).ravel()])
 
 
 def job_result(res: SolveResult, *, job_id: str, wall_s: float, run_dir: str = "", state: str = "done") -> JobResult:

@@ -178,3 +178,17 @@ def test_actuation_budget_stops_the_solver():
     res = run(_make("gds", rig, target, obj, options), plant, sampler)
     assert res.actuations == plant.actuations == 9
     assert "budget" in res.reason
+
+
+def test_records_and_results_encode_as_bus_messages():
+    from optimizer_service.report import job_result, progress_message
+    from shared.messages import JobProgress, JobResult, decode, encode
+
+    rig = load_rig()
+    target, sampler, obj, plant, options = _setup(rig, max_actuations=8)
+    res = run(_make("gds", rig, target, obj, options), plant, sampler)
+    msg = decode(encode(progress_message(res.history[-1], job_id="j1", stamp_ns=1)), JobProgress)
+    assert msg.actuation == 8 and msg.kind == res.history[-1].kind and len(msg.pose) == 16
+    back = decode(encode(job_result(res, job_id="j1", wall_s=1.5)), JobResult)
+    assert back.actuations == 8 and back.a_opt_kpa == [float(x) for x in res.a_opt_kpa]
+    assert back.D_history == [h.D for h in res.history]
