@@ -8,6 +8,7 @@ iproute2 (``ip``); skipped with the reason otherwise.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import subprocess
 
@@ -125,11 +126,12 @@ def test_messages_cross_without_acl(netlab, tmp_path):
     assert "put from=monitor" in out["bridge"] and "put from=optimizer" in out["bridge"]
 
 
-def _real_stack(netlab, tmp_path, *, acl: bool) -> str:
+def _real_stack(netlab, tmp_path, *, acl: bool, job: bool = False) -> str:
     """Router in r, simulation and bridge in a, scanner and optimizer in b, the monitor in c (client mode).
 
     With ``acl``, the router is router-acl.json5 and each service logs in as its role with its own
-    client-acl.json5, as on a lab network. Returns the monitor's snapshot.
+    client-acl.json5, as on a lab network. With ``job``, an operator in c then runs a shape job
+    (``mannequin run``) that crosses every namespace. Returns the monitor's snapshot.
     """
     from tests.deploy.test_stack_real import _available, _rig_copy
 
@@ -137,6 +139,10 @@ def _real_stack(netlab, tmp_path, *, acl: bool) -> str:
     if "sim" not in names or "bridge" not in names:
         pytest.skip(f"needs the simulation and the bridge; this build has {names}")
     rig = _rig_copy(tmp_path)
+    if job:  # only the skin's settling lag runs faster (as in tests/e2e): a job in under a minute
+        text = rig.read_text()
+        assert "[simulation]\ntime_scale = 1.0" in text
+        rig.write_text(text.replace("[simulation]\ntime_scale = 1.0", "[simulation]\ntime_scale = 8.0"))
     ep = f"tcp/{ROUTER}:7447"
     hosts = {"router": "r", "sim": "a", "bridge": "a", "scanner": "b", "optimizer": "b", "monitor": "c"}
     where = lambda name: ["ip", "netns", "exec", netlab.ns[hosts[name]]]  # noqa: E731
@@ -175,6 +181,13 @@ def _real_stack(netlab, tmp_path, *, acl: bool) -> str:
                 procs.append(cmd)
                 assert cmd.popen.wait(60) == 0, cmd.output
                 commands[name] = cmd.output
+        if job:  # optimizer in b → bridge in a → sim in a → scanner in b → optimizer; the operator in c
+            run = Proc(where("monitor") + mannequin("run", "dev_01", "--rig", str(rig), "--connect", ep,
+                                                    *zenoh_args("monitor"), "--max-steps", "1", "--initial",
+                                                    "3,3,3,3", "--timeout", "300"), "run", tmp_path)
+            procs.append(run)
+            assert run.popen.wait(360) == 0, run.output
+            commands["run"] = run.output
     finally:
         for p in reversed(procs):
             p.stop()
@@ -187,11 +200,13 @@ def _real_stack(netlab, tmp_path, *, acl: bool) -> str:
     if acl:
         assert "query setpoint replies=0" in commands["monitor"], commands["monitor"]
         assert "reply accepted=True" in commands["optimizer"], commands["optimizer"]
+    if job:
+        assert re.search(r"job job-\S+: done", commands["run"]), commands["run"]
     return out
 
 
-def test_real_services_across_namespaces(netlab, tmp_path):
-    _real_stack(netlab, tmp_path, acl=False)
+def test_real_services_across_namespaces_and_a_job_completes(netlab, tmp_path):
+    _real_stack(netlab, tmp_path, acl=False, job=True)
 
 
 def test_real_services_with_access_control(netlab, tmp_path):
