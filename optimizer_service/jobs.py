@@ -99,6 +99,10 @@ class Job:
     def cancel(self) -> None:
         self._cancel.set()
 
+    @property
+    def cancelled(self) -> bool:
+        return self._cancel.is_set()
+
     def resume(self) -> int:
         """Replay the run folder's log into the solver; returns how many actuations were replayed."""
         logged = self.run_folder.actuations()

@@ -147,11 +147,10 @@ class OptimizerService:
             return self._refuse(f"cannot resume {req.run_dir}: {exc}")
 
     def _start(self, spec: JobSpec, target: Mesh, run: RunFolder, *, resume: bool) -> msg.JobReply:
-        holder: dict = {}
-        plant = ServicePlant(self.rig, self.ss.session, on_wait=lambda why: holder["job"].note(why) if why else None,
-                             should_stop=lambda: holder["job"]._cancel.is_set())
+        plant = ServicePlant(self.rig, self.ss.session)
         job = Job(self.rig, spec, target, run, plant, on_progress=lambda p: self.progress.put(msg.encode(p)))
-        holder["job"] = job
+        plant.on_wait = lambda why: job.note(why or "resumed")  # pauses (and their end) show in the status
+        plant.should_stop = lambda: job.cancelled
         if resume:
             job.resume()  # replays the log: no actuation is repeated
         self.job = job
