@@ -209,3 +209,18 @@ def test_estop_mid_job_fails_it_safely_and_absent_services_are_named(stack, clie
                          and r, 30, "a submit refused because the scanner is absent")
     assert "not present" in refused.reason
     stack.start("scanner")
+
+
+def test_bad_job_requests_are_refused_with_a_reason_and_the_service_keeps_serving(stack, client, keys):
+    for payload, why in ((b"\xc1garbage", "does not decode"), (b"\x93\x01\x02\x03", "Expected `object`")):
+        replies = list(client.get(keys.optimizer_jobs, payload=payload, timeout=10))
+        reply = msg.decode(replies[0].ok.payload.to_bytes(), msg.JobReply)
+        assert not reply.ok and why in reply.reason and "JobSubmit" in reply.reason, reply.reason
+    too_high = submit(client, keys, max_steps=1, initial_kpa=[3.0, 3.0, 30.0, 3.0])
+    assert not too_high.ok and "'lower_waist' is 30.000 kPa, outside its limits" in too_high.reason
+    missing = ask(client, keys, msg.JobSubmit(target_path="/nonexistent/body.ply"))
+    assert not missing.ok and "target:" in missing.reason and "body.ply" in missing.reason
+    unknown = submit(client, keys, options={"lambda_typo": 0.5})
+    assert not unknown.ok and "unknown solver option" in unknown.reason
+    status = ask(client, keys, msg.JobStatusQuery())  # still serving: answers (with the last job, if one ran)
+    assert status.ok or status.reason == "no job (current) known to this service", status.reason
