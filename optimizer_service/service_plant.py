@@ -21,6 +21,7 @@ from shared import messages as msg
 from shared.config import RigConfig
 from shared.errors import PayloadError, ServiceUnavailable
 from shared.keys import Keys
+from shared.session import services_present
 from shared.units import now_ns
 
 from .plant import Measurement, Plant, PlantError
@@ -35,8 +36,6 @@ class RigFault(PlantError):
 
 def services_missing(session: zenoh.Session, keys: Keys, names=REQUIRED_SERVICES, timeout_s: float = 1.0) -> list[str]:
     """Which of ``names`` have no liveliness token right now."""
-    from shared.session import services_present
-
     present = set(services_present(session, keys, timeout_s))
     return [n for n in names if n not in present]
 
@@ -53,10 +52,9 @@ class ServicePlant(Plant):
         self.on_wait = on_wait or (lambda why: None)
         self.should_stop = should_stop or (lambda: False)
         self.sampler = sampler or Sampler(rig.roi)
-        self._state_lock = threading.Lock()
         self._state: msg.BridgeState | None = None
-        self._state_cond = threading.Condition(self._state_lock)
-        self._bad_states = 0
+        self._state_cond = threading.Condition()
+        self.bad_states = 0  # bridge/state payloads that did not decode (skipped, counted)
         # bridge/state arrives at the control rate: the callback only decodes and stores (no Zenoh calls)
         self._sub = session.declare_subscriber(self.keys.bridge_state, self._on_state)
         self.last_state: msg.BridgeState | None = None
@@ -66,7 +64,7 @@ class ServicePlant(Plant):
         try:
             state = msg.decode(sample.payload.to_bytes(), msg.BridgeState)
         except PayloadError:
-            self._bad_states += 1
+            self.bad_states += 1
             return
         with self._state_cond:
             self._state = state
