@@ -99,8 +99,82 @@ def table(dirs) -> int:
     return 0
 
 
+def floor(args) -> int:
+    """Where the calibrated model's remaining error comes from: the mesh, the parameters, or the scan.
+
+    On the held-out setpoints of the calibration run (design(rig, actuations + holdout, seed)[actuations:])
+    the plant's noise-free truth (its own rig file, its own mesh) against: the plant's *true* parameters at
+    other meshes (what a perfect calibration at that mesh could reach), the calibrated model of OUT/rig, and
+    the uncalibrated model; mean distance over the samples where the core faces the scanner, mm."""
+    import numpy as np
+
+    from optimizer_service.model import SkinPredictor
+    from simulation.world import mannequin_for
+
+    plant_rig = load_rig(bench_solvers.rig_path(args.plant))
+    shipped = load_rig(ROOT / "deploy" / "rigs" / "sim.toml")
+    a = calibration.design(shipped, args.actuations + args.holdout, args.seed)[args.actuations:]
+    mask = calibration.facing_samples(shipped, mannequin_for(shipped))
+
+    def at(rig, nodes):
+        return msgspec.structs.replace(rig, simulation=msgspec.structs.replace(rig.simulation, nodes=nodes))
+
+    truth = SkinPredictor.for_plant(shipped, plant_rig)
+    ref = [truth.predict(x).points_m for x in a]
+    preds = {f"plant parameters, {n} nodes": SkinPredictor.for_plant(shipped, at(plant_rig, n))
+             for n in (int(x) for x in args.floor_nodes.split(","))}
+    for d in args.dirs:
+        rig = load_rig(Path(d) / "rig" / "sim.toml")
+        if rig.calibration is not None:
+            preds[f"calibrated ({d}), {rig.calibration.nodes} nodes"] = SkinPredictor.for_rig(rig)
+    preds["uncalibrated, 1500 nodes"] = SkinPredictor.for_rig(shipped)
+    rows = {}
+    for name, pred in preds.items():
+        t0 = time.perf_counter()
+        err = [np.linalg.norm(pred.predict(x).points_m - r, axis=1)[mask].mean() * 1000.0 for x, r in zip(a, ref)]
+        rows[name] = float(np.mean(err))
+        print(f"{args.plant}: {name:50s} {rows[name]:.3f} mm (per setpoint {np.round(err, 3).tolist()}, "
+              f"{time.perf_counter() - t0:.0f} s)", flush=True)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / f"floor__{args.plant}.json").write_text(json.dumps({"plant": args.plant, "setpoints_kpa": a.tolist(),
+                                                                "mean_mm": rows, "load_average": os.getloadavg()},
+                                                               indent=1))
+    return 0
+
+
+def ceiling(args) -> int:
+    """The best a calibration could do at a mesh: the `model` solver planning on the plant's *own* rig file
+    (its true physics, sensors and camera) at --floor-nodes, on the plant; first planned actuation against the
+    best reachable (cached in OUT by `run`)."""
+    out = Path(args.out)
+    plant_rig = load_rig(bench_solvers.rig_path(args.plant))
+    shipped = load_rig(ROOT / "deploy" / "rigs" / "sim.toml")
+    rows = []
+    for body in args.bodies.split(","):
+        mesh = bench_solvers.load_target(body)
+        best = bench_solvers.reach_row(shipped, plant_rig, args.plant, body, mesh, out)
+        for n in (int(x) for x in args.floor_nodes.split(",")):
+            path = out / f"solve__{body}__plant-parameters-{n}.json"
+            if not path.exists():
+                model = msgspec.structs.replace(plant_rig, simulation=msgspec.structs.replace(plant_rig.simulation, nodes=n))
+                row = bench_solvers.solve_row("model", model, plant_rig, args.plant, body, mesh, best, args.seed)
+                path.write_text(json.dumps(row, indent=1, default=float))
+            row = json.loads(path.read_text())
+            rows.append(row)
+            print(f"{args.plant} {body:9s} plant-parameters-{n:<5d} actuations {row['actuations']:2d} first "
+                  f"{row['true_errors_mm'][0]:.3f} mm ({row['true_errors_mm'][0] / best['mean_mm']:.2f}x best "
+                  f"{best['mean_mm']:.3f}) final {row['true_mean_mm']:.3f} mm", flush=True)
+    return 0
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p.add_argument("--ceiling", action="store_true",
+                   help="no calibration: the model solver on the plant's own parameters at --floor-nodes")
+    p.add_argument("--floor", nargs="*", default=None, metavar="DIR", dest="dirs",
+                   help="no run: the remaining prediction error's sources (calibrated models of these OUT dirs)")
+    p.add_argument("--floor-nodes", default="600,1200,1500")
     p.add_argument("--plant", default="sim-mismatch")
     p.add_argument("--bodies", default="reach_m1,dev_03")
     p.add_argument("--nodes", type=int, default=600)
@@ -110,6 +184,10 @@ def main() -> int:
     p.add_argument("--out", default="/tmp/bench-calibration")
     p.add_argument("--table", nargs="+", default=None, metavar="DIR")
     args = p.parse_args()
+    if args.dirs is not None:
+        return floor(args)
+    if args.ceiling:
+        return ceiling(args)
     return table(args.table) if args.table else run(args)
 
 

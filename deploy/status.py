@@ -135,6 +135,9 @@ def main(argv: list[str] | None = None) -> int:
         if router is not None:
             router.close()
     report(names, rig.name, health, routers=routers)
+    from optimizer_service.calibration import summary  # the calibration beside this rig file: age, held-out error
+
+    print(f"  {summary(rig)}")
     if not names:
         print("mannequin status: no service answered; start the stack with `mannequin up`", file=sys.stderr)
         return 1

@@ -16,7 +16,8 @@ mismatch plants) and the opening pressure (offset + gain · opening enters the l
 tells them apart: kept). ``conditioning`` reports the variance inflation of every parameter. Samples
 count only where the core faces the scanner (``facing_samples``).
 
-Pure: no Zenoh; the plant is whatever ``optimizer_service.plant.load_plant`` builds.
+Pure but for ``rig_plant`` (the command's default plant: the running rig over Zenoh, a ``ServicePlant``,
+imported only when used); in-process the plant is whatever ``optimizer_service.plant.load_plant`` builds.
 """
 
 from __future__ import annotations
@@ -606,23 +607,233 @@ def summary(rig: RigConfig, now: datetime | None = None) -> str:
             f"(uncalibrated {cal.heldout_before_mm:.2f} mm)")
 
 
+def current(rig: RigConfig, rig_path: str | Path | None) -> tuple[RigConfig, str]:
+    """The rig with its calibration file as it is *now* (a service loaded its rig at start; a calibration
+    written since applies from the next job) and what changed, "" if nothing. A file that does not load
+    keeps the calibration in use, and says why; no file means the rig file as written."""
+    from shared.config import DEFAULT_RIG, _with_calibration
+    from shared.errors import ConfigError
+
+    path = Path(rig_path) if rig_path else DEFAULT_RIG
+    try:
+        now = _with_calibration(msgspec.structs.replace(rig, calibration=None), path)
+    except ConfigError as exc:
+        return rig, f"calibration not reloaded, the one in use is kept: {exc}"
+    if msgspec.to_builtins(now.calibration) == msgspec.to_builtins(rig.calibration):
+        return rig, ""
+    return now, f"model calibration reloaded: {summary(now)}"
+
+
+# ---- the shots a calibration was fitted on, and the refit after a job -------------------------------------
+
+MAX_JOB_SHOTS = 30  # a refit keeps the designed sequence and at most this many actuations of recent jobs
+
+
+def shots_path(rig_path: str | Path) -> Path:
+    """``<rig stem>.calibration.shots.npz``: the actuations the calibration beside it was fitted and validated on."""
+    return calibration_path(rig_path).with_suffix(".shots.npz")
+
+
+def save_shots(rig_path: str | Path, fit_shots: list[Shot], heldout: list[Shot]) -> Path:
+    """Keep the shots with the calibration (atomically), so that a refit starts from all the data, not one job's."""
+    import io
+
+    shots = list(fit_shots) + list(heldout)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, pressure_kpa=np.array([s.pressure_kpa for s in shots], np.float64),
+                        points_m=np.array([s.points_m for s in shots], np.float64),
+                        heldout=np.array([False] * len(fit_shots) + [True] * len(heldout)),
+                        source=np.array([s.source for s in shots], dtype=str))
+    path = shots_path(rig_path)
+    write_atomic(path, buf.getvalue())
+    return path
+
+
+def load_shots(rig: RigConfig, rig_path: str | Path) -> tuple[list[Shot], list[Shot]]:
+    """(fit, held-out) shots kept beside the rig's calibration; none when there is no file; bad ones refused."""
+    path = shots_path(rig_path)
+    if not path.is_file():
+        return [], []
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            p, pts, held, src = z["pressure_kpa"], z["points_m"], z["heldout"], z["source"]
+    except (OSError, ValueError, KeyError) as exc:
+        raise CalibrationError(f"{path}: unreadable: {exc}") from None
+    n = int(np.prod(rig.roi.sample_grid))
+    shots = [Shot(p[i], pts[i], str(src[i])) for i in range(len(p))]
+    for s in shots:
+        check_shot(rig, s, n)
+    return [s for s, h in zip(shots, held) if not h], [s for s, h in zip(shots, held) if h]
+
+
+def _is_job_shot(s: Shot) -> bool:
+    return " actuation " in s.source and not s.source.startswith(("fit ", "held-out "))
+
+
+def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *, groups=GROUPS,
+                    max_nfev: int = 8, progress: Callable[[str], None] | None = None) -> dict:
+    """Refit the calibration with a finished job's log added to the data it was fitted on; adopt it only when it
+    predicts the held-out actuations (every third of the job's among them) better than the calibration in use.
+
+    ``rig`` is the rig the job ran with (its calibration, if any, is the one in use). Returns the report's
+    ``refit`` entry, also written into the job's result.json: the model's prediction error for the job's first
+    planned actuation before and after, the held-out errors, adopted or not and why. Never raises for refused
+    data or a failed fit: the entry says why and the calibration in use is untouched.
+    """
+    from optimizer_service.runlog import RunFolder
+    from simulation.world import mannequin_for
+
+    from .model import calibrated_rig
+
+    say = progress or (lambda s: None)
+    t0 = time.perf_counter()
+    run = RunFolder(run_dir)
+    cal = rig.calibration
+    entry: dict = {"adopted": False, "calibration": str(calibration_path(rig_path))}
+    try:
+        n = int(np.prod(rig.roi.sample_grid))
+        job = shots_from_run(rig, run_dir, n)
+        old_fit, old_held = load_shots(rig, rig_path)
+        jf, jh = split_runs(job)
+        # the oldest jobs' shots go first once there are too many (the designed sequence stays)
+        kept_fit = [s for s in old_fit if not _is_job_shot(s)] + [s for s in old_fit if _is_job_shot(s)][-MAX_JOB_SHOTS:]
+        fit_shots, held = kept_fit + jf, old_held + jh
+        if len(fit_shots) < 2 or not held:
+            raise CalibrationError(f"too little data to refit ({len(fit_shots)} to fit, {len(held)} held out)")
+        nodes = cal.nodes if cal is not None else None
+        check = tuple(c for c in CANDIDATES if cal is None or c not in cal.dropped)
+        say(f"refit: {len(fit_shots)} actuations to fit ({len(jf)} from {run.path.name}), {len(held)} held out")
+        res = fit(rig, fit_shots, held, nodes=nodes, groups=groups, check=check, max_nfev=max_nfev,
+                  plant=cal.plant if cal is not None else "", runs=[*(cal.runs if cal is not None else []), str(run_dir)],
+                  progress=say)
+        base = msgspec.structs.replace(rig, simulation=msgspec.structs.replace(
+            rig.simulation, nodes=res.calibration.nodes), calibration=None)
+        mask = facing_samples(rig, mannequin_for(calibrated_rig(base)))
+        first = job[:1]
+        new_rig = msgspec.structs.replace(rig, calibration=res.calibration)
+        entry.update(first_actuation_before_mm=heldout_error_of(rig, first, mask),
+                     first_actuation_after_mm=heldout_error_of(new_rig, first, mask),
+                     heldout_in_use_mm=res.heldout_current_mm, heldout_refit_mm=res.heldout_after_mm,
+                     actuations_fit=len(fit_shots), actuations_heldout=len(held), adopted=res.adopt)
+        if res.adopt:
+            write_calibration(rig_path, res.calibration)
+            save_shots(rig_path, fit_shots, held)
+            entry["why"] = (f"held-out error {res.heldout_current_mm:.3f} → {res.heldout_after_mm:.3f} mm: "
+                            "the next job plans on the refitted model")
+        else:
+            entry["why"] = (f"not adopted: held-out error {res.heldout_after_mm:.3f} mm is not below "
+                            f"{res.heldout_current_mm:.3f} mm of the model in use")
+    except MannequinError as exc:  # CalibrationError, a run folder that does not read, a model that fails
+        entry["why"] = f"not refitted: {exc}"
+    except Exception as exc:  # a bug must not take the job service's thread down: the entry says what happened
+        entry["why"] = f"not refitted: internal error: {type(exc).__name__}: {exc}"
+    entry["wall_s"] = time.perf_counter() - t0
+    try:
+        result = run.result() or {}
+        run.write_result(result | {"refit": entry})
+    except (MannequinError, OSError) as exc:
+        entry["why"] += f" (result.json not updated: {exc})"
+    say(f"refit: {entry['why']}")
+    return entry
+
+
 # ---- acquisition and the command -----------------------------------------------------------------------
 
+class Cancelled(MannequinError):
+    """The designed sequence was stopped (Ctrl-C, SIGTERM) before it was complete."""
+
+
 def acquire(rig: RigConfig, plant, pressures: np.ndarray, tag: str,
-            progress: Callable[[str], None] | None = None) -> list[Shot]:
-    """Actuate each vector on the plant (settled and scanned), returning the shots; bad scans are refused."""
+            progress: Callable[[str], None] | None = None,
+            should_stop: Callable[[], bool] | None = None) -> list[Shot]:
+    """Actuate each vector on the plant (settled and scanned), returning the shots; bad scans are refused.
+
+    ``should_stop`` is checked before every actuation; a plant that gives up because of the stop (a wait
+    abandoned) is a cancel too, as in ``driver.drive``. The caller brings the rig to rest.
+    """
     from optimizer_service.sampling import Sampler
 
     say = progress or (lambda s: None)
+    stop = should_stop or (lambda: False)
     sampler = Sampler(rig.roi)
     shots = []
     for i, a in enumerate(pressures):
+        if stop():
+            raise Cancelled(f"stopped before {tag} actuation {i + 1}/{len(pressures)}")
         t0 = time.perf_counter()
-        m = plant.actuate(a)
+        try:
+            m = plant.actuate(a)
+        except MannequinError as exc:
+            if stop():
+                raise Cancelled(f"stopped during {tag} actuation {i + 1}/{len(pressures)} ({exc})") from None
+            raise
         shots.append(shot_from_measurement(rig, sampler, m, f"{tag} actuation {i + 1}"))
-        say(f"{tag} {i + 1}/{len(pressures)}: a = {np.round(a, 2).tolist()} kPa, scanned in "
-            f"{time.perf_counter() - t0:.1f} s")
+        say(f"{tag} {i + 1}/{len(pressures)}: a = {np.round(a, 2).tolist()} kPa, measured "
+            f"{np.round(m.pressure_kpa, 2).tolist()} kPa, settled and scanned in {time.perf_counter() - t0:.1f} s")
     return shots
+
+
+def rig_plant(rig: RigConfig, args, say: Callable[[str], None], should_stop: Callable[[], bool]):
+    """The running rig over Zenoh (``mannequin up --rig R``) as a plant: a ``ServicePlant``, so each actuation
+    is acknowledged, settled and scanned exactly like a job's. Refuses when the bridge or the scanner is absent,
+    or when the optimizer is running a job (two drivers of one rig)."""
+    from shared import messages as msg
+    from shared.errors import PayloadError, ServiceUnavailable
+    from shared.keys import Keys
+    from shared.session import ServiceSession, zenoh_config_from_args
+
+    from .service_plant import ServicePlant, services_missing
+
+    keys = Keys(rig.name)
+    ss = ServiceSession("client-calibrate", keys, zenoh_config_from_args(args, rig))
+    try:
+        missing = services_missing(ss.session, keys, timeout_s=2.0)
+        if missing:
+            raise ServiceUnavailable(f"rig {rig.name!r}: service(s) not present: {', '.join(missing)} "
+                                     f"(is `mannequin up --rig ...` running, is --connect right?)")
+        for r in ss.session.get(keys.optimizer_status, timeout=2.0):
+            if r.ok is None:
+                continue
+            try:
+                job = msg.decode(r.ok.payload.to_bytes(), msg.ServiceStatus).info.get("job") or {}
+            except PayloadError:
+                continue
+            if job.get("state") in ("queued", "running", "paused"):
+                raise ServiceUnavailable(f"the optimizer is running job {job.get('job_id')} on rig {rig.name!r}: "
+                                         "calibrate once it has ended (or cancel it)")
+        plant = ServicePlant(rig, ss.session, on_wait=lambda why: say(why or "resumed"), should_stop=should_stop)
+    except BaseException:
+        ss.close()
+        raise
+    close = plant.close
+
+    def close_all() -> None:
+        close()
+        ss.close()
+
+    plant.close = close_all
+    return plant
+
+
+def run_sequence(rig: RigConfig, plant, pressures: np.ndarray, n_fit: int, say: Callable[[str], None],
+                 should_stop: Callable[[], bool]) -> tuple[list[Shot], list[Shot], str]:
+    """The designed sequence on the plant; however it ends, the rig is brought to rest (``driver.rest_plant``,
+    vented over Zenoh) and the plant closed. Returns (fit shots, held-out shots, how the rig was left); an
+    exception carries the rest in ``exc.rest``."""
+    from .driver import rest_plant
+
+    try:
+        fit_shots = acquire(rig, plant, pressures[:n_fit], "fit", say, should_stop)
+        held = acquire(rig, plant, pressures[n_fit:], "held-out", say, should_stop)
+    except BaseException as exc:
+        say("bringing the rig to rest ...")
+        exc.rest = rest_plant(plant)
+        say(f"rig {exc.rest}")
+        plant.close()
+        raise
+    rest = rest_plant(plant)
+    plant.close()
+    return fit_shots, held, rest
 
 
 def split_runs(shots: list[Shot]) -> tuple[list[Shot], list[Shot]]:
@@ -635,16 +846,20 @@ def calibrate_parser():
 
     from shared.cliargs import int_at_least
     from shared.config import DEFAULT_RIG
+    from shared.session import add_zenoh_arguments
 
     p = argparse.ArgumentParser(
         prog="mannequin calibrate",
         description="Fit the rig's skin model to the rig (bounded least squares of model samples against measured "
                     "samples), validate it on held-out actuations and keep it beside the rig file as "
-                    "<rig stem>.calibration.toml when it predicts them better. In-process against a plant; "
-                    "the Zenoh rig is not supported yet.")
+                    "<rig stem>.calibration.toml when it predicts them better. By default against the running rig "
+                    "over Zenoh (mannequin up --rig FILE): each designed actuation is settled and scanned like a "
+                    "job's, and the rig is vented at the end. Ctrl-C vents the rig and leaves any existing "
+                    "calibration as it was (exit 130).")
     p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file (the model to calibrate, and its limits)")
-    p.add_argument("--plant", default=None, help="'sim' (in-process simulated rig) or package.module:Class "
-                                                 "(default: sim, unless only --from-runs is given)")
+    p.add_argument("--plant", default=None,
+                   help="'zenoh' (the running rig, the default), 'sim' (in-process simulated rig, the default with "
+                        "--plant-rig) or package.module:Class; none with only --from-runs")
     p.add_argument("--plant-rig", metavar="FILE", default=None,
                    help="sim plant: its physics, sensors and camera pose from this rig file")
     p.add_argument("--actuations", type=int_at_least(0), default=None,
@@ -657,26 +872,38 @@ def calibrate_parser():
     p.add_argument("--no-footprints", action="store_true", help="do not fit the chambers' footprint shifts")
     p.add_argument("--max-evals", type=int_at_least(2), default=8, help="least-squares evaluations at most")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the design and of the plant's noise")
+    add_zenoh_arguments(p)
     return p
 
 
+def _raise_interrupt(*_) -> None:
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
+    import signal
     import sys
 
+    from optimizer_service.driver import NO_REST
     from optimizer_service.plant import load_plant
     from shared.config import load_rig
+    from shared.lifecycle import stop_on_signals
 
     parser = calibrate_parser()
     args = parser.parse_args(argv)
     say = lambda s: print(f"mannequin calibrate: {s}", flush=True)  # noqa: E731
+    untouched = "any existing calibration is left as it was"
+    # set-up errors (bad arguments, a rig file that does not load, refused data) are exit 2, before any actuation
     try:
         rig = load_rig(args.rig)
-        if args.plant_rig and (args.plant or "sim") != "sim":
-            parser.error("--plant-rig is for the sim plant (an outside plant brings its own physics)")
-        use_plant = args.plant is not None or not args.from_runs
+        spec = args.plant or ("sim" if args.plant_rig else None)
+        if args.plant_rig and spec != "sim":
+            parser.error("--plant-rig is for the sim plant (an outside plant or the Zenoh rig brings its own physics)")
+        use_plant = spec is not None or not args.from_runs
         n_fit = args.actuations if args.actuations is not None else (2 * rig.k + 1 if use_plant else 0)
         if n_fit and not use_plant:
             use_plant = True
+        spec = spec or "zenoh"
         n_held = args.holdout if args.holdout is not None else max(2, n_fit // 3)
         n_samples = int(np.prod(rig.roi.sample_grid))
         fit_shots, held = [], []
@@ -685,30 +912,53 @@ def main(argv: list[str] | None = None) -> int:
             fit_shots += f
             held += h
             say(f"{d}: {len(f)} actuations to fit, {len(h)} held out")
-        plant_name = ""
-        if use_plant and n_fit:
-            spec = args.plant or "sim"
-            options = {"seed": args.seed}
-            if spec == "sim" and args.plant_rig:
-                options["plant_rig"] = load_rig(args.plant_rig)
-            plant_name = spec + (f" ({Path(args.plant_rig).name})" if args.plant_rig else "")
-            plant = load_plant(spec, rig, **options)
-            try:
-                a = design(rig, n_fit + n_held, args.seed)
-                say(f"designed sequence: {n_fit} actuations to fit, {n_held} held out, on plant {plant_name}")
-                fit_shots += acquire(rig, plant, a[:n_fit], "fit", say)
-                held += acquire(rig, plant, a[n_fit:], "held-out", say)
-            finally:
-                plant.close()
-        groups = tuple(g for g in GROUPS if not (g == "footprints" and args.no_footprints))
-        result = fit(rig, fit_shots, held, nodes=args.nodes, groups=groups, max_nfev=args.max_evals,
-                     plant=plant_name, runs=args.from_runs, progress=say)
+        pressures = design(rig, n_fit + n_held, args.seed) if use_plant and n_fit else None
     except CalibrationError as exc:
-        print(f"mannequin calibrate: refused: {exc} (any existing calibration is left as it was)", file=sys.stderr)
+        print(f"mannequin calibrate: refused: {exc} ({untouched})", file=sys.stderr)
         return 2
     except (MannequinError, ValueError, OSError) as exc:
         print(f"mannequin calibrate: error: {exc}", file=sys.stderr)
         return 2
+    plant_name = ""
+    stop = stop_on_signals()  # Ctrl-C / SIGTERM during the sequence: finish the wait, vent, exit 130
+    try:
+        if pressures is not None:
+            if spec == "zenoh":
+                plant_name = f"rig {rig.name!r} over Zenoh"
+                plant = rig_plant(rig, args, say, stop.is_set)
+            else:
+                options = {"seed": args.seed}
+                if spec == "sim" and args.plant_rig:
+                    options["plant_rig"] = load_rig(args.plant_rig)
+                plant_name = spec + (f" ({Path(args.plant_rig).name})" if args.plant_rig else "")
+                plant = load_plant(spec, rig, **options)
+            say(f"designed sequence: {n_fit} actuations to fit, {n_held} held out, on {plant_name}")
+            f, h, rest = run_sequence(rig, plant, pressures, n_fit, say, stop.is_set)
+            fit_shots += f
+            held += h
+            if rest != NO_REST:
+                say(f"sequence done: rig {rest}")
+        # the fit only computes (the rig is at rest): Ctrl-C now simply ends it
+        signal.signal(signal.SIGINT, _raise_interrupt)
+        signal.signal(signal.SIGTERM, _raise_interrupt)
+        groups = tuple(g for g in GROUPS if not (g == "footprints" and args.no_footprints))
+        result = fit(rig, fit_shots, held, nodes=args.nodes, groups=groups, max_nfev=args.max_evals,
+                     plant=plant_name, runs=args.from_runs, progress=say)
+    except (Cancelled, KeyboardInterrupt) as exc:
+        rest = getattr(exc, "rest", "")
+        print(f"mannequin calibrate: cancelled{': rig ' + rest if rest else ''}; {untouched}", file=sys.stderr)
+        return 130
+    except CalibrationError as exc:
+        rest = getattr(exc, "rest", "")
+        print(f"mannequin calibrate: refused: {exc}{'; rig ' + rest if rest else ''} ({untouched})", file=sys.stderr)
+        return 2
+    except (MannequinError, OSError) as exc:
+        rest = getattr(exc, "rest", "")
+        print(f"mannequin calibrate: failed: {exc}{'; rig ' + rest if rest else ''}; {untouched}", file=sys.stderr)
+        return 1
+    finally:
+        signal.signal(signal.SIGINT, signal.default_int_handler)
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
     cal = result.calibration
     for name, x, s in zip(result.names, result.x, result.sigma):
         say(f"  {name:24s} {x:9.4f} ± {s:.4f}")
@@ -721,6 +971,7 @@ def main(argv: list[str] | None = None) -> int:
             f"mm of the model in use; {calibration_path(args.rig)} left as it was (picture: {png})")
         return 1
     path = write_calibration(args.rig, cal)
+    save_shots(args.rig, fit_shots, held)  # a refit after a job starts from these
     say(f"held-out error {result.heldout_before_mm:.3f} → {result.heldout_after_mm:.3f} mm "
         f"({result.heldout_before_mm / max(result.heldout_after_mm, 1e-9):.1f}× lower); wrote {path} and {png} "
         f"({result.solves} model solves, {result.wall_s:.0f} s)")

@@ -18,7 +18,7 @@ from pathlib import Path
 import zenoh
 
 from shared import messages as msg
-from shared.config import RigConfig, load_rig
+from shared.config import DEFAULT_RIG, RigConfig, load_rig
 from shared.errors import GeometryError, MannequinError, PayloadError
 from shared.geometry import Mesh, load_mesh
 from shared.keys import Keys
@@ -53,6 +53,7 @@ class OptimizerService:
         self.progress = ss.track(s.declare_publisher(self.keys.optimizer_progress,
                                                      congestion_control=zenoh.CongestionControl.BLOCK))
         self.events = ss.track(s.declare_publisher(self.keys.optimizer_events))
+        self.rig_path: Path | None = None  # set by main: its calibration file is re-read before every job
         self.job: Job | None = None
         self.thread: threading.Thread | None = None
         self._published: str | None = None  # id of the last job whose result was published
@@ -148,6 +149,12 @@ class OptimizerService:
                 self.rig.check_pressures(req.initial_kpa, what="initial actuation")
             except ValueError as exc:
                 return self._refuse(str(exc))
+        if self.rig_path is not None:  # a `mannequin calibrate` since the start applies from this job on
+            from .calibration import current
+
+            self.rig, changed = current(self.rig, self.rig_path)
+            if changed:
+                print(f"mannequin optimizer: {changed}", flush=True)
         spec = JobSpec(job_id=new_job_id(), target_name=req.target_name or target.name or "target",
                        solver=req.solver, options=dict(req.options), initial_kpa=req.initial_kpa,
                        max_steps=req.max_steps, pose_mode=req.pose_mode, seed=req.seed, created_ns=now_ns(),
@@ -226,6 +233,11 @@ class OptimizerService:
         self.progress.put(msg.encode(result))
         print(f"mannequin optimizer: job {job.spec.job_id} {result.state} after {result.actuations} actuations"
               f"{': ' + result.reason if result.reason else ''}", flush=True)
+        if job.rig.jobs.refit_calibration and self.rig_path is not None and result.actuations:
+            from .calibration import refit_after_job  # opt-in ([jobs] refit_calibration): the next job plans on it
+
+            refit_after_job(job.rig, self.rig_path, job.run_folder.path,
+                            progress=lambda text: print(f"mannequin optimizer: {text}", flush=True))
 
     def status(self) -> msg.ServiceStatus:
         info = {"run_root": str(self.run_root), "rejected": self.rejected}
@@ -250,6 +262,7 @@ def main(argv: list[str] | None = None) -> int:
         run_root.mkdir(parents=True, exist_ok=True)
         ss = ServiceSession(SERVICE, Keys(rig.name), zenoh_config_from_args(args, rig))
         service = OptimizerService(rig, ss, run_root.resolve())
+        service.rig_path = Path(args.rig) if args.rig else DEFAULT_RIG
     except (MannequinError, OSError) as exc:
         print(f"mannequin optimizer: {exc}", file=sys.stderr)
         return 1

@@ -99,13 +99,17 @@ def test_bad_data_is_refused_with_a_reason(setup, tmp_path):
                                   "scan 1")
 
 
-def _run_folder(path, rig, pressure_kpa, points_m):
+def _run_folder(path, rig, pressure_kpa, points_m, more=()):
+    """A run folder as a job leaves it: rig.json and one log line per (pressures, samples)."""
     path.mkdir()
     (path / "rig.json").write_text(json.dumps(msgspec.to_builtins(rig)))
-    line = {"actuation": 1, "step": 0, "kind": "plan", "a_kpa": [1.0] * rig.k, "pressure_kpa": list(pressure_kpa),
-            "points_m": np.asarray(points_m).tolist(), "normals": np.zeros_like(points_m).tolist(), "noise_mm": None,
-            "D": 1.0, "mean_err_mm": 1.0, "max_err_mm": 1.0, "pose": np.eye(4).tolist()}
-    (path / "actuations.jsonl").write_text(json.dumps(line) + "\n")  # NaN written as JSON's NaN token
+    lines = []
+    for i, (p, pts) in enumerate([(pressure_kpa, points_m), *more]):
+        lines.append(json.dumps({"actuation": i + 1, "step": 0, "kind": "plan", "a_kpa": [1.0] * rig.k,
+                                 "pressure_kpa": list(p), "points_m": np.asarray(pts).tolist(),
+                                 "normals": np.zeros_like(pts).tolist(), "noise_mm": None, "D": 1.0,
+                                 "mean_err_mm": 1.0, "max_err_mm": 1.0, "pose": np.eye(4).tolist()}))
+    (path / "actuations.jsonl").write_text("\n".join(lines) + "\n")  # NaN written as JSON's NaN token
     return path
 
 
@@ -162,3 +166,46 @@ def test_calibrated_model_applies_skin_fields_footprints_and_camera(setup):
     cam = calibrated_camera(r)
     np.testing.assert_allclose(cam[:3, 3] - rig.scanner.extrinsic_np()[:3, 3], -np.array(c.camera_translation_mm) / 1000.0)
     assert "held-out error" in cal.summary(r)
+
+
+def test_refit_after_a_job_replaces_a_poor_calibration_and_reports_the_first_actuation(setup, tmp_path):
+    """[jobs] refit_calibration: the job's log joins the kept shots; the report gets the model's prediction
+    error at the job's first actuation before and after, and the refit is adopted only because it is better."""
+    rig, fit_shots, held, res = setup
+    rig_file = tmp_path / "lab.toml"
+    rig_file.write_bytes(DEFAULT_RIG.read_bytes())
+    poor = msgspec.structs.replace(res.calibration, gain=[1.0] * 4, offset_kpa=[0.0] * 4,
+                                   camera_translation_mm=[0.0, 0.0, 0.0], heldout_after_mm=99.0)
+    cal.write_calibration(rig_file, poor)
+    cal.save_shots(rig_file, fit_shots[:3], held[:1])
+    run = _run_folder(tmp_path / "job-1", rig, held[1].pressure_kpa, held[1].points_m,
+                      more=[(s.pressure_kpa, s.points_m) for s in fit_shots[3:]] + [(held[0].pressure_kpa, held[0].points_m)])
+    (run / "result.json").write_text(json.dumps({"state": "done"}))
+    entry = cal.refit_after_job(msgspec.structs.replace(rig, calibration=poor), rig_file, run,
+                                groups=("sensors", "camera"), max_nfev=3)
+    assert entry["adopted"], entry
+    assert entry["first_actuation_after_mm"] < entry["first_actuation_before_mm"] / 2, entry
+    assert entry["heldout_refit_mm"] < entry["heldout_in_use_mm"]
+    assert json.loads((run / "result.json").read_text())["refit"]["adopted"] is True
+    kept = load_rig(rig_file).calibration
+    np.testing.assert_allclose(kept.gain, GAIN, atol=0.05)
+    assert str(run) in kept.runs
+    f, h = cal.load_shots(rig, rig_file)
+    assert len(f) == 3 + 2 and len(h) == 1 + 1  # the job's third actuation is held out
+    # a service that loaded the rig before sees the new calibration at its next job
+    now, changed = cal.current(msgspec.structs.replace(rig, calibration=poor), rig_file)
+    assert now.calibration.gain == pytest.approx(kept.gain) and changed.startswith("model calibration reloaded")
+    assert cal.current(now, rig_file) == (now, "")
+
+
+def test_refit_refuses_another_rigs_log_and_leaves_the_calibration(setup, tmp_path):
+    rig, fit_shots, _, res = setup
+    rig_file = tmp_path / "lab.toml"
+    rig_file.write_bytes(DEFAULT_RIG.read_bytes())
+    written = cal.write_calibration(rig_file, res.calibration)
+    before = written.read_bytes()
+    other = _run_folder(tmp_path / "other", msgspec.structs.replace(rig, rig=msgspec.structs.replace(rig.rig, name="lab2")),
+                        [1.0] * 4, fit_shots[0].points_m)
+    entry = cal.refit_after_job(msgspec.structs.replace(rig, calibration=res.calibration), rig_file, other)
+    assert not entry["adopted"] and "log from another rig" in entry["why"]
+    assert written.read_bytes() == before
