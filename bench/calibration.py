@@ -63,11 +63,12 @@ def run(args) -> int:
     rows = []
     for body in args.bodies.split(","):
         mesh = bench_solvers.load_target(body)
-        best = bench_solvers.reach_row(shipped, plant_rig, args.plant, body, mesh, out)
+        best = bench_solvers.reach_row(shipped, plant_rig, args.plant, body, mesh, out, pose_mode=args.pose_mode)
         for name, rig in variants.items():
             path = out / f"solve__{body}__{name}.json"
             if not path.exists():
-                row = bench_solvers.solve_row("model", rig, plant_rig, args.plant, body, mesh, best, args.seed)
+                row = bench_solvers.solve_row("model", rig, plant_rig, args.plant, body, mesh, best, args.seed,
+                                              pose_mode=args.pose_mode)
                 path.write_text(json.dumps(row, indent=1, default=float))
             row = json.loads(path.read_text())
             row["variant"] = name
@@ -181,6 +182,8 @@ def main() -> int:
     p.add_argument("--actuations", type=int, default=9)
     p.add_argument("--holdout", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--pose-mode", default=None, choices=("free", "bounded", "fixed"),
+                   help="the jobs' pose mode (default: the rig's); use a fresh OUT per mode (the caches do not say it)")
     p.add_argument("--out", default="/tmp/bench-calibration")
     p.add_argument("--table", nargs="+", default=None, metavar="DIR")
     args = p.parse_args()

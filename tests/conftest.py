@@ -18,6 +18,7 @@ from tests.support import Proc, free_tcp_port, mannequin
 XDIST_GROUPS = {
     "tests/e2e/test_end_to_end.py": "e2e",  # one stack of four services per module, its jobs in sequence
     "tests/e2e/test_crashes.py": "e2e_crashes",
+    "tests/e2e/test_calibrate.py": "e2e_calibrate",  # its stack; the later tests read the first one's calibration
     "tests/deploy/test_netns.py": "netns",  # one set of network namespaces and veth pairs
     "tests/firmware/test_c_core.py": "firmware",  # one sanitised host build per worker
     "tests/firmware/test_host_firmware.py": "firmware",
