@@ -207,18 +207,41 @@ def _counts(rig: RigConfig, kpa: np.ndarray) -> np.ndarray:
     return kpa / gain + off
 
 
+def _bridge_status(session, keys, timeout_s):
+    """The running bridge's ServiceStatus; None if no bridge is present, False if one is but does not answer.
+
+    Presence comes from the bridge's health token: a status query sent by a session opened a moment ago
+    can come back empty at once (no route yet), which must not be taken for an absent bridge.
+    """
+    from shared import messages as m
+    from shared.session import services_present
+
+    if "bridge" not in services_present(session, keys, 1.0):
+        return None
+    deadline = time.monotonic() + timeout_s
+    while True:
+        left = deadline - time.monotonic()
+        for reply in session.get(keys.bridge_status, timeout=max(min(left, 2.0), 0.1)):
+            if reply.ok is not None:
+                return m.decode(reply.ok.payload.to_bytes(), m.ServiceStatus)
+        if time.monotonic() >= deadline:
+            return False
+        time.sleep(0.1)
+
+
 def _device_via_bridge(rig, session, keys, timeout_s) -> tuple[Check, DeviceReading] | None:
+    """The device as the running bridge sees it; None when no bridge is present."""
     import zenoh
 
     from shared import messages as m
 
-    status = None
-    for reply in session.get(keys.bridge_status, timeout=min(timeout_s, 2.0)):
-        if reply.ok is not None:
-            status = m.decode(reply.ok.payload.to_bytes(), m.ServiceStatus)
-            break
+    status = _bridge_status(session, keys, timeout_s)
     if status is None:
         return None
+    if status is False:  # the port belongs to that bridge: no handshake of our own
+        return failed("device", f"a bridge is present on rig {rig.name!r} but did not answer on {keys.bridge_status} "
+                                f"within {timeout_s:g} s", "check the bridge's log, or restart it"), \
+            DeviceReading(None, None, None, "unknown", [])
     sub = session.declare_subscriber(keys.bridge_state, zenoh.handlers.FifoChannel(256))
     states, skews = [], []
     t_end = time.monotonic() + 1.0
@@ -286,7 +309,7 @@ def _device_direct(rig, timeout_s) -> tuple[Check, DeviceReading]:
 
 def check_zero(rig: RigConfig, reading: DeviceReading) -> Check:
     if reading.pressures_kpa is None:
-        return skipped("sensors zeroed", "no pressure readings (the device check failed)")
+        return skipped("sensors zeroed", f"no pressure readings from the device (mode {reading.mode})")
     if reading.setpoint_kpa is not None and np.any(reading.setpoint_kpa != 0):
         return skipped("sensors zeroed", f"not checked: the chambers hold a setpoint {reading.setpoint_kpa.tolist()} kPa")
     worst = int(np.argmax(np.abs(reading.pressures_kpa)))
@@ -396,13 +419,14 @@ def check_scanner(rig, session, keys, timeout_s) -> Check:
 
 def _scanner_trouble(session, keys) -> str:
     """The scanner service's own account of why it delivers nothing ("" if none answers)."""
-    from shared import messages as m
+    from scanner_service.client import status
+    from shared.errors import ServiceUnavailable
 
-    for reply in session.get(keys.scanner_status, timeout=2.0):
-        if reply.ok is not None:
-            info = m.decode(reply.ok.payload.to_bytes(), m.ServiceStatus).info
-            return f"source {info.get('source', '?')} {info.get('state', '?')}, last error: {info.get('last_error') or 'none'}"
-    return ""
+    try:
+        info = status(session, keys, 3.0).info
+    except ServiceUnavailable:
+        return ""
+    return f"source {info.get('source', '?')} {info.get('state', '?')}, last error: {info.get('last_error') or 'none'}"
 
 
 def check_clock(reading: DeviceReading | None) -> Check:
@@ -471,10 +495,16 @@ def run_checks(rig: RigConfig, rig_path: Path, args, out=print) -> list[Check]:
     return results
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse prints the whole usage)
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
     from shared.session import add_zenoh_arguments
 
-    p = argparse.ArgumentParser(prog="mannequin doctor", description=__doc__.split("\n\n")[0])
+    p = _Parser(prog="mannequin doctor", description=__doc__.split("\n\n")[0])
     p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
     p.add_argument("--zero", action="store_true",
                    help="take the chambers' readings at atmosphere as the sensor offsets and write them into the rig file")

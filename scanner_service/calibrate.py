@@ -104,11 +104,12 @@ def _scan_from_service(rig: RigConfig, args) -> np.ndarray:
 
     session = ServiceSession("scanner-calibrate", Keys(rig.name), zenoh_config_from_args(args, rig))
     try:
-        reply = capture(session.session, session.keys, n_frames=args.frames, timeout_s=args.timeout)
+        reply = capture(session.session, session.keys, n_frames=args.frames, timeout_s=args.timeout,
+                        requester="scanner-calibrate")
     finally:
         session.close()
     if not reply.ok or reply.frame is None:
-        raise MannequinError(f"scanner-calibrate: the scanner refused the capture: {reply.reason}")
+        raise MannequinError(f"the scanner refused the capture: {reply.reason}")
     pts = reply.frame.points_np().astype(np.float64)
     if reply.frame.frame_id == "mannequin":  # back to the scanner frame with the extrinsic that put it there
         pts = transform_points(invert_transform(rig.scanner.extrinsic_np()), pts)
@@ -146,17 +147,26 @@ def _toml(t: np.ndarray) -> str:
     return f"[scanner]\nextrinsic = [\n{rows},\n]"
 
 
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str):  # one line, exit 2 (argparse prints the whole usage)
+        print(f"{self.prog}: error: {message}", file=sys.stderr)
+        raise SystemExit(2)
+
+
 def build_parser() -> argparse.ArgumentParser:
+    from shared.cli import count, number
+    from shared.messages import CAPTURE_TIMEOUT_MAX_S
     from shared.session import add_zenoh_arguments
 
-    p = argparse.ArgumentParser(prog="mannequin scanner-calibrate", description=__doc__.split("\n\n")[0],
-                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = _Parser(prog="mannequin scanner-calibrate", description=__doc__.split("\n\n")[0],
+                formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
     p.add_argument("--scan", metavar="FILE", help="a zero-pressure scan in the scanner frame (PLY/PCD, metres); "
                                                    "default: one capture from the running scanner service")
     p.add_argument("--write", action="store_true", help="write the result into the rig file (keeps a .bak copy)")
-    p.add_argument("--frames", type=int, default=3, help="frames fused for the capture (default 3)")
-    p.add_argument("--timeout", type=float, default=10.0, help="capture timeout in seconds (default 10)")
+    p.add_argument("--frames", type=count(1, 64), default=3, help="frames fused for the capture (1..64, default 3)")
+    p.add_argument("--timeout", type=number(0.0, CAPTURE_TIMEOUT_MAX_S, above=True, what="seconds"), default=10.0,
+                   metavar="S", help=f"capture timeout in seconds (at most {CAPTURE_TIMEOUT_MAX_S:g}, default 10)")
     add_zenoh_arguments(p)
     return p
 
@@ -164,8 +174,6 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
-        if not 1 <= args.frames <= 64:
-            raise MannequinError(f"--frames {args.frames} is outside 1..64")
         from shared.config import DEFAULT_RIG
         from simulation.mannequin import read_mesh
 
@@ -177,7 +185,14 @@ def main(argv: list[str] | None = None) -> int:
             verts, tris = read_mesh(core)
         except (OSError, FileNotFoundError, RuntimeError) as exc:
             raise MannequinError(f"cannot read the core mesh {core}: {exc}") from None
-        pts = _scan_from_file(args.scan) if args.scan else _scan_from_service(rig, args)
+        if args.scan:
+            pts = _scan_from_file(args.scan)
+        else:
+            try:
+                pts = _scan_from_service(rig, args)
+            except MannequinError as exc:  # the stack, not the arguments: exit 1
+                print(f"mannequin scanner-calibrate: {exc}", file=sys.stderr)
+                return 1
         res = calibrate_extrinsic(pts, verts, tris, rig.scanner.extrinsic_np())
         backup = write_extrinsic(rig_path, res.extrinsic) if args.write else None
     except (MannequinError, OSError) as exc:

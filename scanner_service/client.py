@@ -7,39 +7,69 @@ import time
 import zenoh
 
 from shared import messages as msg
-from shared.errors import PayloadError, ServiceUnavailable
+from shared.errors import MannequinError, ServiceUnavailable
 from shared.keys import Keys
+from shared.session import services_present
 
 # Extra time a querier waits beyond the capture's own timeout, for processing and transfer.
 REPLY_MARGIN_S = 10.0
+# A query that finds no route comes back empty at once; an absent scanner is reported this soon.
+FIRST_CONTACT_S = 5.0
+ROUTE_RETRY_S = 0.1  # pause before asking again when the query found no queryable
 
 
 def capture(session: zenoh.Session, keys: Keys, after_ns: int | None = None, *, n_frames: int = 1,
-            timeout_s: float = 10.0, fuse: str = "median") -> msg.CaptureReply:
+            timeout_s: float = 10.0, fuse: str = "median", requester: str = "") -> msg.CaptureReply:
     """A frame captured after ``after_ns`` (default: now), fused from ``n_frames``.
 
     Asked with congestion control BLOCK, so the (large) reply is not dropped under load. Raises
+    MannequinError for a request the scanner would refuse (checked here, before anything is sent) and
     ServiceUnavailable when no scanner answers; a scanner's refusal comes back as ``ok=False``.
     """
+    if not 0 < timeout_s <= msg.CAPTURE_TIMEOUT_MAX_S:
+        raise MannequinError(f"capture timeout {timeout_s:g} s is outside (0, {msg.CAPTURE_TIMEOUT_MAX_S:g}] s "
+                             "(the scanner refuses longer waits)")
+    if not 1 <= n_frames <= 64:
+        raise MannequinError(f"capture of {n_frames} frames is outside 1..64")
     request = msg.CaptureRequest(after_ns=time.time_ns() if after_ns is None else int(after_ns),
-                                 n_frames=n_frames, timeout_s=timeout_s, fuse=fuse)
-    return _ask(session, keys.scanner_capture, msg.encode(request), msg.CaptureReply, timeout_s + REPLY_MARGIN_S)
+                                 n_frames=n_frames, timeout_s=timeout_s, fuse=fuse, requester=requester)
+    return _ask(session, keys, keys.scanner_capture, msg.encode(request), msg.CaptureReply,
+                timeout_s + REPLY_MARGIN_S)
 
 
 def status(session: zenoh.Session, keys: Keys, timeout_s: float = 5.0) -> msg.ServiceStatus:
     """The scanner's ServiceStatus (source, rate achieved, frames, drops, last error)."""
-    return _ask(session, keys.scanner_status, None, msg.ServiceStatus, timeout_s)
+    return _ask(session, keys, keys.scanner_status, None, msg.ServiceStatus, timeout_s)
 
 
-def _ask(session, key: str, payload: bytes | None, type_, timeout_s: float):
-    replies = session.get(key, payload=payload, timeout=timeout_s,
-                          congestion_control=zenoh.CongestionControl.BLOCK)
-    for reply in replies:
-        if reply.ok is not None:
-            try:
+def _ask(session, keys: Keys, key: str, payload: bytes | None, type_, timeout_s: float):
+    """One reply of the scanner to a query on ``key``, within ``timeout_s``.
+
+    A session opened a moment ago (peer mode) may not know the scanner's queryable yet: Zenoh then ends
+    the query at once with no reply and nothing reached the scanner, so it is asked again until the time
+    is up. An absent scanner (no health token) is reported after FIRST_CONTACT_S, not at the end.
+    """
+    start = time.monotonic()
+    deadline = start + timeout_s
+    presence_checked = False
+    while True:
+        left = deadline - time.monotonic()
+        for reply in session.get(key, payload=payload, timeout=max(left, 0.1),
+                                 congestion_control=zenoh.CongestionControl.BLOCK):
+            if reply.ok is not None:
                 return msg.decode(reply.ok.payload.to_bytes(), type_)
-            except PayloadError:
-                raise
-        err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err is not None else "?"
-        raise ServiceUnavailable(f"{key}: error reply: {err}")
-    raise ServiceUnavailable(f"{key}: no scanner answered within {timeout_s:g} s")
+            err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err is not None else "?"
+            if err.strip().lower() == "timeout":
+                raise ServiceUnavailable(f"{key}: the scanner received the query but gave no reply within "
+                                         f"{timeout_s:g} s")
+            raise ServiceUnavailable(f"{key}: error reply: {err}")
+        now = time.monotonic()
+        if not presence_checked and now - start >= min(FIRST_CONTACT_S - 1.0, timeout_s / 2):
+            presence_checked = True
+            if "scanner" not in services_present(session, keys, 1.0):
+                raise ServiceUnavailable(f"no scanner service on rig {keys.rig!r} (no health/scanner token): "
+                                         "start it (mannequin up, or mannequin scanner)")
+        if time.monotonic() >= deadline:
+            raise ServiceUnavailable(f"{key}: the scanner is present but no query sent within {timeout_s:g} s got "
+                                     "a reply (no route to its queryable yet, or its replies were lost)")
+        time.sleep(ROUTE_RETRY_S)

@@ -54,10 +54,9 @@ def _doctor(*args, timeout=120):
     return subprocess.run(mannequin("doctor", *args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
-@pytest.mark.xfail(strict=False, reason="scanner-calibrate's live capture went unanswered (no reply in 30 s) in the "
-                   "last fresh-clone runs, after the scanner's capture changes of the same session; open, not "
-                   "yet diagnosed (closing note)")
 def test_every_check_passes_on_the_virtual_rig(tmp_path):
+    """Doctor and scanner-calibrate each open a fresh peer session and query at once (the capture used to
+    come back unanswered when the session had no route to the scanner yet)."""
     rig_path = _rig_copy(tmp_path, f"doctor{os.getpid()}")
     rig = load_rig(rig_path)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
