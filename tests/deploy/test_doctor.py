@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import re
 import subprocess
+import time
 
 import numpy as np
 import pytest
@@ -168,3 +169,27 @@ def test_tls_files_are_checked(tmp_path):
     assert c.status == "FAIL" and "listen_private_key /nonexistent/key.pem" in c.detail
     conf.write_text('{ transport: { link: { tls: { root_ca_certificate: "ca.pem" } } } }')
     assert check_tls(load_rig(), args).status == "PASS"
+
+
+def test_bad_arguments_are_one_line_and_no_stack_fails_fast_with_fixes(tmp_path, capsys):
+    from deploy.doctor import main
+
+    for argv, what in [(["--timeout", "abc"], "--timeout"), (["--timeout", "0"], "outside 0.5..120"),
+                       (["--bogus"], "unrecognized arguments: --bogus"),
+                       (["--rig", str(tmp_path / "none.toml")], "none.toml")]:
+        try:
+            rc = main(argv)
+        except SystemExit as exc:
+            rc = exc.code
+        err = capsys.readouterr().err.strip().splitlines()
+        assert rc == 2 and len(err) == 1 and what in err[0] and "Traceback" not in err[0], (argv, err)
+
+    # nothing running: no router on the endpoint, no emulator behind the rig's port
+    rig_path = _rig_copy(tmp_path, "doctornone")
+    t0 = time.monotonic()
+    assert main(["--rig", str(rig_path), "--connect", f"tcp/127.0.0.1:{free_tcp_port()}", "--timeout", "2"]) == 1
+    assert time.monotonic() - t0 < 30  # the imports of the package check take most of it
+    lines = capsys.readouterr().out.splitlines()
+    fails = [line for line in lines if line.startswith("FAIL")]
+    assert [f.split(":")[0] for f in fails] == ["FAIL serial port", "FAIL zenoh router", "FAIL device", "FAIL scanner"]
+    assert all(" -- fix: " in f for f in fails) and "failed: serial port, zenoh router, device, scanner" in lines[-1]
