@@ -217,7 +217,8 @@ class RealSenseConfig(Section):
     width_px: Annotated[int, _m("depth stream width", ge=16, le=4096)] = 848
     height_px: Annotated[int, _m("depth stream height", ge=16, le=4096)] = 480
     fps: Annotated[int, _m("depth stream frame rate", ge=1, le=300)] = 30
-    recording: Annotated[str, _m("play this recording (.bag, or .db3 as SDK 2.56+ writes) instead of a camera")] = ""
+    recording: Annotated[str, _m("play this recording (.db3 as SDK 2.58+ writes; an older SDK's .bag is "
+                                 "untested) instead of a camera")] = ""
     recording_real_time: Annotated[bool, _m("play a recording at its recorded pace (false: a frame per read)")] = False
     depth_min_m: Annotated[float, _m("threshold filter: nearer depth is dropped", ge=0.0)] = 0.1
     depth_max_m: Annotated[float, _m("threshold filter: farther depth is dropped", gt=0.0)] = 2.0

@@ -2,7 +2,7 @@
 (a paraboloid in the mannequin frame, seen through a tilted extrinsic, with the depth intrinsics of a D435
 at 848x480) and the source plays it back through the SDK's playback, filters and deprojection.
 
-librealsense 2.56+ records ROS 2 bags (SQLite, ``.db3``): ``rs.recorder`` refuses a ``.bag`` name
+The SDK (2.59 here) records ROS 2 bags (SQLite, ``.db3``): ``rs.recorder`` refuses a ``.bag`` name
 ("Output file must have .db3 extension"), so the recording here is a ``.db3``.
 """
 
