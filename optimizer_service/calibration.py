@@ -733,7 +733,10 @@ def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *
         run.write_result(result | {"refit": entry})
     except (MannequinError, OSError) as exc:
         entry["why"] += f" (result.json not updated: {exc})"
-    say(f"refit: {entry['why']}")
+    first = "" if "first_actuation_before_mm" not in entry else (
+        f"; prediction error at the job's first actuation {entry['first_actuation_before_mm']:.3f} mm before, "
+        f"{entry['first_actuation_after_mm']:.3f} mm after the refit")
+    say(f"refit: {entry['why']}{first}")
     return entry
 
 
