@@ -11,6 +11,7 @@ machine's), disk space for run folders. Exit 0 when every check passes (or is sk
 from __future__ import annotations
 
 import argparse
+import functools
 import importlib
 import os
 import re
@@ -70,10 +71,18 @@ def check_python() -> Check:
     return passed("python", f"Python {v.major}.{v.minor}.{v.micro} at {sys.executable}")
 
 
+@functools.lru_cache(maxsize=1)
+def _distributions() -> dict[str, list[str]]:
+    """Import name → distributions; scanning every installed package takes ~0.5 s, so once per run."""
+    from importlib import metadata
+
+    return metadata.packages_distributions()
+
+
 def _version(module_name: str, module) -> str:
     from importlib import metadata
 
-    for dist in metadata.packages_distributions().get(module_name, []):
+    for dist in _distributions().get(module_name, []):
         try:
             return metadata.version(dist)
         except metadata.PackageNotFoundError:

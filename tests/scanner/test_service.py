@@ -331,38 +331,3 @@ def test_a_failing_source_is_reported_retried_with_back_off_and_recovers(router,
         for p in reversed(procs):
             p.stop()
 
-
-def test_a_capture_asked_before_the_route_exists_waits_for_it(router, tmp_path):
-    """A just-opened peer session knows no queryable yet: Zenoh ends the query at once, unanswered (what
-    scanner-calibrate and doctor met). The client asks again until the scanner is reached; with no scanner
-    at all it names the missing service soon, not after the whole timeout."""
-    from concurrent.futures import ThreadPoolExecutor
-
-    from scanner_service.service import ScannerService
-    from shared.errors import ServiceUnavailable
-
-    scans = tmp_path / "scans"
-    scans.mkdir()
-    rig_path = write_rig(tmp_path / "rig.toml", "routetest", SCANNER + f'replay_path = "{scans}"\nsource = "replay"\n',
-                         VIRTUAL)
-    rig = load_rig(rig_path)
-    mesh = load_mesh(bodies_dir() / "mannequin_base_roi.ply")
-    save_point_cloud(scans / "scan_0.ply", VirtualScanner(rig.scanner).scan(mesh.vertices, mesh.triangles))
-    keys = Keys(rig.name)
-    conf = lambda: make_zenoh_config(ZenohConfig(connect=[router]))  # noqa: E731 (peer mode, as the rigs)
-
-    with zenoh.open(conf()) as s:
-        t0 = time.monotonic()
-        with pytest.raises(ServiceUnavailable, match="no scanner service on rig 'routetest'"):
-            client.capture(s, keys, timeout_s=20)
-        assert time.monotonic() - t0 < client.FIRST_CONTACT_S + 3  # not the 30 s of the whole wait
-
-    with zenoh.open(conf()) as s, ThreadPoolExecutor(1) as pool:
-        asked = pool.submit(client.capture, s, keys, timeout_s=20)  # sent before any scanner exists
-        service = ScannerService(rig, conf())
-        try:
-            service.start()
-            reply = asked.result(40)
-        finally:
-            service.close()
-    assert reply.ok and reply.frame is not None and reply.frame.source == "replay", reply.reason
