@@ -115,7 +115,8 @@ def test_job_status_and_result_decode_whatever_a_note_or_reason_says(text, tmp_p
         def _actuate(self, a_kpa):
             raise msg.PayloadError(text)
 
-    spec = JobSpec(job_id="j", target_name="t", max_steps=1, pose_mode="fixed")
+    # lm actuates first (a model-based solver would plan on the skin model for every example first)
+    spec = JobSpec(job_id="j", target_name="t", max_steps=1, pose_mode="fixed", solver="lm")
     job = Job(rig, spec, target, RunFolder.create(tmp_path_factory.mktemp("run"), spec, rig, target),
               Failing(rig, seed=0), figures=False)
     job.note(text)
