@@ -399,6 +399,32 @@ def mean_error_mm(pred: np.ndarray, shots: list[Shot], mask: np.ndarray) -> tupl
 
 # ---- the fit -------------------------------------------------------------------------------------------
 
+OUTLIER_FACTOR = 3.0  # a shot this many times farther from the model than the median shot ...
+OUTLIER_MIN_MM = 2.0  # ... and at least this far is not a skin the model describes
+
+
+def screen_outliers(model: "ParamModel", fit_shots: list[Shot], heldout: list[Shot],
+                    say: Callable[[str], None]) -> tuple[list[Shot], list[Shot]]:
+    """Leave out shots far from the uncalibrated model's prediction compared with the others (a scan taken
+    before the skin had settled, someone in front of the scanner): least squares would bend every parameter
+    towards them. Refuses, naming them, when too few shots are left."""
+    shots = list(fit_shots) + list(heldout)
+    pred, _ = model.predict(model.x0, shots, keep=False)
+    err = np.array([mean_error_mm(pred[i:i + 1], [s], model.mask)[0] for i, s in enumerate(shots)])
+    limit = max(OUTLIER_FACTOR * float(np.median(err)), OUTLIER_MIN_MM)
+    bad = {i for i, e in enumerate(err) if e > limit}
+    for i in sorted(bad):
+        say(f"left out {shots[i].source}: its samples lie {err[i]:.2f} mm from the model's prediction, the median "
+            f"shot's {np.median(err):.2f} mm (a scan of a skin that had not settled?)")
+    keep_fit = [s for i, s in enumerate(fit_shots) if i not in bad]
+    keep_held = [s for i, s in enumerate(heldout) if i + len(fit_shots) not in bad]
+    if bad and (len(keep_fit) < 2 or not keep_held):
+        raise CalibrationError("too few consistent actuations left ("
+                               + ", ".join(f"{shots[i].source} {err[i]:.1f} mm from the model" for i in sorted(bad))
+                               + f", the median {np.median(err):.2f} mm)")
+    return keep_fit, keep_held
+
+
 def fit(rig: RigConfig, fit_shots: list[Shot], heldout: list[Shot], *, nodes: int | None = None,
         groups=GROUPS, check=CANDIDATES, max_nfev: int = 8, refresh: int = 3, plant: str = "", runs=(),
         progress: Callable[[str], None] | None = None) -> Fit:
@@ -416,6 +442,7 @@ def fit(rig: RigConfig, fit_shots: list[Shot], heldout: list[Shot], *, nodes: in
     # identifiability: the candidates' columns beside the fitted ones, at the model's values; the same
     # Jacobian (its kept columns: a fixed parameter does not change the others' derivatives) starts the fit
     probe = ParamModel(rig, nodes=nodes, groups=groups, candidates=check)
+    fit_shots, heldout = screen_outliers(probe, fit_shots, heldout, say)
     base0, clouds0 = probe.predict(probe.x0, fit_shots)
     jac0 = probe.jacobian(probe.x0, fit_shots, base0, clouds0, say)
     cond = conditioning(jac0[np.repeat(np.tile(probe.mask, len(fit_shots)), 3)], probe.scale, probe.names)
@@ -670,7 +697,15 @@ def _is_job_shot(s: Shot) -> bool:
     return " actuation " in s.source and not s.source.startswith(("fit ", "held-out "))
 
 
-def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *, groups=GROUPS,
+def fitted_groups(cal: Calibration | None) -> tuple[str, ...]:
+    """The parameter groups a calibration was fitted with (from its uncertainty table), GROUPS without one."""
+    if cal is None or not cal.uncertainty:
+        return GROUPS
+    marks = {"prestretch": "prestretch", "sensors": "gain", "footprints": "dx_mm", "camera": "rot_deg"}
+    return tuple(g for g in GROUPS if marks[g] in cal.uncertainty) or GROUPS
+
+
+def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *, groups=None,
                     max_nfev: int = 8, progress: Callable[[str], None] | None = None) -> dict:
     """Refit the calibration with a finished job's log added to the data it was fitted on; adopt it only when it
     predicts the held-out actuations (every third of the job's among them) better than the calibration in use.
@@ -703,7 +738,7 @@ def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *
         nodes = cal.nodes if cal is not None else None
         check = tuple(c for c in CANDIDATES if cal is None or c not in cal.dropped)
         say(f"refit: {len(fit_shots)} actuations to fit ({len(jf)} from {run.path.name}), {len(held)} held out")
-        res = fit(rig, fit_shots, held, nodes=nodes, groups=groups, check=check, max_nfev=max_nfev,
+        res = fit(rig, fit_shots, held, nodes=nodes, groups=groups or fitted_groups(cal), check=check, max_nfev=max_nfev,
                   plant=cal.plant if cal is not None else "", runs=[*(cal.runs if cal is not None else []), str(run_dir)],
                   progress=say)
         base = msgspec.structs.replace(rig, simulation=msgspec.structs.replace(

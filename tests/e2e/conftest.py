@@ -16,12 +16,18 @@ from tests.support import Proc, free_tcp_port, mannequin
 
 
 @pytest.fixture(scope="module")
-def stack(tmp_path_factory):
+def make_stack():
+    """How a module's stack is built from (folder, endpoint): a module may override this fixture."""
+    return lambda folder, endpoint: LocalStack(write_test_rig(folder), endpoint, folder)
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory, make_stack):
     folder = tmp_path_factory.mktemp("stack")
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     router = Proc(mannequin("router", "--listen", endpoint), "router", folder)
     router.wait_for("mannequin router: ready", 20)
-    s = LocalStack(write_test_rig(folder), endpoint, folder)
+    s = make_stack(folder, endpoint)
     try:
         s.start_all()
         yield s

@@ -1,39 +1,69 @@
 """``mannequin calibrate`` against the running virtual rig over Zenoh (sim, bridge, scanner, optimizer as processes).
 
-The model to calibrate is a copy of the stack's rig file with a wrong pre-stretch (1.07, the skin the
-sim runs has 1.03) and a coarse mesh, so a calibration has something to find; the copy also waits
-only a few seconds for a missing service. Few actuations: the sequence, its progress and how it ends
-(vented, exit codes, the calibration kept or untouched) are what is tested here; the fit's accuracy is
-tests/optimizer/test_calibration.py's.
+The sim runs the test rig (pre-stretch 1.03, 600 nodes); bridge, scanner, optimizer and calibrate run a
+copy of it with a wrong pre-stretch (1.07) and refits after jobs on, so a calibration has something to
+find and the optimizer plans on it. Few actuations, a coarse model: the sequence, its progress and how it
+ends (vented, exit codes, the calibration kept or untouched), the optimizer picking the calibration up and
+refitting after a job are what is tested here; the fit's accuracy is tests/optimizer/test_calibration.py's.
 """
 
 from __future__ import annotations
 
+import json
 import signal
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from shared import messages as msg
 from shared.config import calibration_path, load_rig
+from tests.e2e.stack import LocalStack, Progress, submit, write_test_rig
 from tests.support import Proc, mannequin, wait_until
 
 pytestmark = pytest.mark.slow
 
-ARGS = ("--actuations", "2", "--holdout", "1", "--nodes", "300", "--no-footprints", "--max-evals", "3")
+ARGS = ("--actuations", "3", "--holdout", "1", "--nodes", "300", "--no-footprints", "--max-evals", "3")
 
 
-def write_model(stack, name: str, *, pause_timeout_s: float = 90.0):
-    text = stack.rig_path.read_text().replace("[simulation]\n", "[simulation]\nprestretch = 1.07\n", 1)
-    text = text.replace("pause_timeout_s = 90.0", f"pause_timeout_s = {pause_timeout_s}\nshape_timeout_s = 20.0")
-    path = stack.rig_path.with_name(name)
+def write_model(plant_path, name: str, *, pause_timeout_s: float = 90.0):
+    """The plant's rig file with a wrong pre-stretch, refits after jobs on, shorter waits for a settled shape."""
+    text = plant_path.read_text().replace("[simulation]\n", "[simulation]\nprestretch = 1.07\n", 1)
+    text = text.replace("pause_timeout_s = 90.0", f"pause_timeout_s = {pause_timeout_s}\nshape_timeout_s = 20.0\n"
+                        "refit_calibration = true")
+    path = plant_path.with_name(name)
     path.write_text(text)
     return path
 
 
+class PlantStack(LocalStack):
+    """The sim on the plant's rig file, every other service on the model's."""
+
+    def __init__(self, plant_path, *args):
+        super().__init__(*args)
+        self.plant_path = plant_path
+
+    def start(self, name: str, timeout_s: float = 90.0) -> Proc:
+        model, self.rig_path = self.rig_path, self.plant_path if name == "sim" else self.rig_path
+        try:
+            return super().start(name, timeout_s)
+        finally:
+            self.rig_path = model
+
+
+@pytest.fixture(scope="module")
+def make_stack():
+    def make(folder, endpoint):
+        plant = write_test_rig(folder).read_text().replace("[simulation]\n", "[simulation]\nnodes = 600\n", 1)
+        (folder / "rig.toml").write_text(plant)  # a coarser sim: its equilibrium keeps up with the scans under load
+        return PlantStack(folder / "rig.toml", write_model(folder / "rig.toml", "model.toml"), endpoint, folder)
+
+    return make
+
+
 @pytest.fixture(scope="module")
 def model_rig(stack):
-    return write_model(stack, "model.toml")
+    return stack.rig_path
 
 
 def calibrate(stack, model_rig, name: str) -> Proc:
@@ -54,13 +84,16 @@ def test_calibrate_over_zenoh_settles_scans_vents_and_keeps_the_calibration(stac
     code = p.popen.wait(600)
     out = p.output
     assert code == 0, out[-3000:]
-    for line in ("fit 1/2: a = ", "fit 2/2", "held-out 1/1", "sequence done: rig vented"):
+    for line in ("fit 1/3: a = ", "fit 3/3", "held-out 1/1", "sequence done: rig vented"):
         assert line in out, out[-3000:]
     cal = load_rig(model_rig).calibration
-    assert cal is not None and cal.nodes == 300 and cal.actuations_fit == 2 and cal.actuations_heldout == 1
-    assert cal.heldout_after_mm < cal.heldout_before_mm
+    # a scan of a skin that had not settled (the sim's equilibrium late under load) is left out, and says so
+    left_out = out.count("mannequin calibrate: left out ")
+    assert cal is not None and cal.nodes == 300, out[-3000:]
+    assert cal.actuations_fit + cal.actuations_heldout + left_out == 4 and cal.actuations_fit >= 2, out[-3000:]
+    assert cal.heldout_after_mm < cal.heldout_before_mm, out[-3000:]
     assert calibration_path(model_rig).with_suffix(".png").is_file()
-    rig = load_rig(stack.rig_path)
+    rig = load_rig(model_rig)
     assert np.max(np.abs(bridge_measured_kpa(client, keys))) <= rig.jobs.rest_tol_kpa
     # mannequin status shows the calibration's age and held-out error
     status = Proc(mannequin("status", "--rig", str(model_rig), "--connect", stack.endpoint), "status", stack.log_dir)
@@ -71,7 +104,7 @@ def test_calibrate_over_zenoh_settles_scans_vents_and_keeps_the_calibration(stac
 def test_ctrl_c_vents_the_rig_leaves_the_calibration_and_exits_130(stack, client, keys, model_rig):
     before = calibration_path(model_rig).read_bytes()
     p = calibrate(stack, model_rig, "calibrate-2")
-    p.wait_for(r"fit 1/2: a = ", 300)
+    p.wait_for(r"fit 1/3: a = ", 300)
     p.signal(signal.SIGINT)
     assert p.popen.wait(120) == 130, p.output[-3000:]
     assert "cancelled: rig vented" in p.output and "left as it was" in p.output, p.output[-3000:]
@@ -80,12 +113,12 @@ def test_ctrl_c_vents_the_rig_leaves_the_calibration_and_exits_130(stack, client
 
 
 def test_a_killed_scanner_ends_it_with_the_reason_and_the_rig_vented(stack, client, keys, model_rig):
-    impatient = write_model(stack, "impatient.toml", pause_timeout_s=6.0)  # fails 6 s after the scanner went
+    impatient = write_model(stack.plant_path, "impatient.toml", pause_timeout_s=6.0)  # fails 6 s after the scanner went
     calibration_path(impatient).write_bytes(calibration_path(model_rig).read_bytes())
     before = calibration_path(impatient).read_bytes()
     p = calibrate(stack, impatient, "calibrate-3")
     try:
-        p.wait_for(r"fit 1/2: a = ", 300)
+        p.wait_for(r"fit 1/3: a = ", 300)
         stack.kill("scanner")
         assert p.popen.wait(180) == 1, p.output[-3000:]
     finally:
@@ -95,3 +128,25 @@ def test_a_killed_scanner_ends_it_with_the_reason_and_the_rig_vented(stack, clie
     assert last.startswith("mannequin calibrate: failed: scanner") and "rig vented" in last, p.output[-3000:]
     assert calibration_path(impatient).read_bytes() == before
     assert np.max(np.abs(bridge_measured_kpa(client, keys))) <= load_rig(stack.rig_path).jobs.rest_tol_kpa
+
+
+def test_the_next_job_plans_on_the_calibration_and_refits_it_after(stack, client, keys, model_rig):
+    """The optimizer started before the calibration existed: its next job re-reads it, and after the job the
+    service refits it with the job's log ([jobs] refit_calibration) and writes the before/after into the report."""
+    before = calibration_path(model_rig).read_bytes()
+    p = Progress(client, keys)
+    try:
+        reply = submit(client, keys, solver=None)
+        assert reply.ok, reply.reason
+        res = wait_until(lambda: p.result(reply.job.job_id), 400, "the job's result")
+    finally:
+        p.close()
+    assert res.state == "done" and res.actuations >= 1, res.reason
+    stack.procs["optimizer"].wait_for(r"model calibration reloaded: model: calibrated", 5)
+    result_json = Path(res.run_dir) / "result.json"
+    refit = wait_until(lambda: json.loads(result_json.read_text()).get("refit"), 400, "the refit in result.json")
+    assert refit["first_actuation_before_mm"] > 0 and refit["first_actuation_after_mm"] > 0, refit
+    job_fit = res.actuations - res.actuations // 3  # every third of the job's actuations is held out
+    assert 2 <= refit["actuations_fit"] <= 3 + job_fit, refit
+    assert (calibration_path(model_rig).read_bytes() != before) == refit["adopted"], refit
+    stack.procs["optimizer"].wait_for(r"refit: .*prediction error at the job's first actuation", 30)

@@ -166,6 +166,8 @@ def test_calibrated_model_applies_skin_fields_footprints_and_camera(setup):
     cam = calibrated_camera(r)
     np.testing.assert_allclose(cam[:3, 3] - rig.scanner.extrinsic_np()[:3, 3], -np.array(c.camera_translation_mm) / 1000.0)
     assert "held-out error" in cal.summary(r)
+    assert cal.fitted_groups(res.calibration) == ("sensors", "camera")  # what a refit fits again
+    assert cal.fitted_groups(None) == cal.GROUPS
 
 
 def test_refit_after_a_job_replaces_a_poor_calibration_and_reports_the_first_actuation(setup, tmp_path):
@@ -209,3 +211,17 @@ def test_refit_refuses_another_rigs_log_and_leaves_the_calibration(setup, tmp_pa
     entry = cal.refit_after_job(msgspec.structs.replace(rig, calibration=res.calibration), rig_file, other)
     assert not entry["adopted"] and "log from another rig" in entry["why"]
     assert written.read_bytes() == before
+
+
+def test_a_scan_of_an_unsettled_skin_is_left_out_and_too_few_left_is_refused(setup):
+    rig, fit_shots, held, _ = setup
+    rest = SimPlant(rig, seed=6).actuate(np.zeros(rig.k))
+    samples = Sampler(rig.roi).sample(rest.points_m).points_m
+    stale = cal.Shot(fit_shots[0].pressure_kpa, samples, "fit actuation 9")  # the rest shape, sent as inflated
+    model = cal.ParamModel(rig, groups=("sensors", "camera"))
+    said = []
+    f, h = cal.screen_outliers(model, fit_shots + [stale], held, said.append)
+    assert [s.source for s in f] == [s.source for s in fit_shots] and len(h) == len(held)
+    assert len(said) == 1 and said[0].startswith("left out fit actuation 9"), said
+    with pytest.raises(cal.CalibrationError, match="too few consistent actuations left .*fit actuation 9"):
+        cal.screen_outliers(model, fit_shots[:1] + [stale], held, said.append)
