@@ -45,6 +45,8 @@ class Loop:
 
     xz: np.ndarray
     stitched: bool = False
+    # True where the segment from point i to i + 1 (cyclically) bridges a hole: no surface was cut there
+    gaps: np.ndarray | None = None
 
     @property
     def area_m2(self) -> float:
@@ -171,9 +173,15 @@ class Slicer:
             (closed if is_closed else open_).append(xz[path])
         loops = [Loop(c) for c in closed if len(c) >= 3]
         if stitch:
-            loops += [Loop(c, stitched=True) for c in _stitch(open_, HOLE_GAP_M, join_across_mid) if len(c) >= 3]
+            pieces = [c for c in _stitch(open_, HOLE_GAP_M, join_across_mid) if len(c) >= 3]
         else:
-            loops += [Loop(c, stitched=True) for c in open_ if len(c) >= 3 and _length(c) > 0.15]
+            pieces = [c for c in open_ if len(c) >= 3 and _length(c) > 0.15]
+        if pieces:
+            # a segment between two chain ends bridges a hole (a chain of one segment is taken for one too)
+            ends = {p.tobytes() for c in open_ for p in (c[0], c[-1])}
+            for c in pieces:
+                end = np.fromiter((p.tobytes() in ends for p in c), bool, len(c))
+                loops.append(Loop(c, stitched=True, gaps=end & np.roll(end, -1)))
         return loops
 
 
@@ -487,33 +495,93 @@ def _landmarks(s: Slicer, cues: dict) -> tuple[dict, float, str, np.ndarray]:
         raise RegistrationError(f"underarm {armpit - lo:.2f} m and crotch {crotch - lo:.2f} m above the lowest point "
                                 "are not a torso apart; the scan's pose is not understood")
     band = (crotch + WAIST_BAND_FRACTION[0] * span, crotch + WAIST_BAND_FRACTION[1] * span)
+    y_waist, rule, centre = _waist(s, band)
+    lm = {"floor": lo, "head_top": hi, "crotch": crotch, "armpit": armpit,
+          "waist_band_lo": band[0], "waist_band_hi": band[1]}
+    return lm, y_waist, rule, centre
+
+
+def _waist(s: Slicer, band: tuple[float, float]) -> tuple[float, str, np.ndarray]:
+    """(natural-waist height, rule, torso area centroid (x, z) there) in the provisional frame."""
     ys = np.arange(band[0] - WAIST_MARGIN_M, band[1] + WAIST_MARGIN_M + 1e-9, 0.001)
     loops = _scan(s, ys)
     ok = np.array([lp is not None for lp in loops])
     if ok.mean() < 0.5:
         raise RegistrationError(f"waist not found: no whole torso section at {100 * (1 - ok.mean()):.0f} % of the "
                                 "waist heights (holes around the waist?)")
-    g = np.array([hull_perimeter(_smoothed_loop(lp.xz)) for lp in loops if lp is not None])
-    ys_ok = ys[ok]
-    y_waist, rule = _natural_waist(ys_ok, g, band)
-    # the torso centre: the median of the whole sections within 3 mm (one may be cut by a hole)
-    near = [lp.centroid() for y, lp in zip(ys, loops) if lp is not None and abs(y - y_waist) <= 0.003]
-    if not near:
-        near = [loops[int(np.flatnonzero(ok)[np.argmin(np.abs(ys_ok - y_waist))])].centroid()]
-    centre = np.median(np.array(near), axis=0)
-    lm = {"floor": lo, "head_top": hi, "crotch": crotch, "armpit": armpit,
-          "waist_band_lo": band[0], "waist_band_hi": band[1]}
-    return lm, y_waist, rule, centre
+    # girths and the centre on the hole-filled torso (a chord across a hole shortens a girth by up to
+    # ~0.6 mm, more than the minimum's depth over ±3 mm, and moves the section's centroid)
+    # the axis on the mirror plane (x = 0 of this frame), so that one side can fill the other's holes
+    axis = np.array([0.0, np.median([lp.centroid()[1] for lp in loops if lp is not None])])
+    r = ndimage.uniform_filter1d(radial_map(loops, axis), RADIAL_SMOOTH, axis=1, mode="wrap")
+    g = np.array([hull_perimeter(radial_points(row, axis)) for row in r])
+    y_waist, rule = _natural_waist(ys, g, band)
+    f = float(np.clip((y_waist - ys[0]) / (ys[1] - ys[0]), 0.0, len(ys) - 1.0))
+    i = min(int(f), len(ys) - 2)
+    row = r[i] + (f - i) * (r[i + 1] - r[i])
+    return y_waist, rule, polygon_centroid(radial_points(row, axis))
 
 
-def _smoothed_loop(xz: np.ndarray, passes: int = 2) -> np.ndarray:
-    """A section curve averaged along itself (3-point, ``passes`` times): scanner noise moves the hull's
-    points outward at random, enough to shift a flat girth minimum by millimetres; the waist height is
-    searched on this, the girths are measured on the raw curve."""
-    out = xz
-    for _ in range(passes):
-        out = (np.roll(out, 1, axis=0) + out + np.roll(out, -1, axis=0)) / 3.0
-    return out
+RADIAL_DIRECTIONS = 360
+# radii averaged over this many directions (5°, about one triangle of the bundled meshes at the waist):
+# scanner noise on a section's points would otherwise inflate its convex hull at random
+RADIAL_SMOOTH = 5
+
+
+def _outer_radii(lp: Loop, centre: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Distance from ``centre`` to the section's outermost crossing along each unit direction (K, 2);
+    NaN where that crossing is a bridged hole (no surface there) or where no segment is crossed."""
+    p = lp.xz - centre
+    e = np.roll(p, -1, axis=0) - p
+    cross_de = dirs[:, 0, None] * e[None, :, 1] - dirs[:, 1, None] * e[None, :, 0]
+    cross_pe = p[:, 0] * e[:, 1] - p[:, 1] * e[:, 0]
+    cross_pd = p[None, :, 0] * dirs[:, None, 1] - p[None, :, 1] * dirs[:, None, 0]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = cross_pe[None, :] / cross_de
+        u = cross_pd / cross_de
+    t = np.where((u >= 0.0) & (u < 1.0) & (t > 0.0) & np.isfinite(t), t, -np.inf)
+    j = np.argmax(t, axis=1)
+    r = t[np.arange(len(dirs)), j]
+    bad = ~np.isfinite(r)
+    if lp.gaps is not None:
+        bad |= lp.gaps[j]
+    return np.where(bad, np.nan, r)
+
+
+def radial_map(loops: list[Loop | None], centre: np.ndarray, n_dirs: int = RADIAL_DIRECTIONS) -> np.ndarray:
+    """The torso surface as radius(height, direction) about one vertical axis through ``centre`` (x, z),
+    holes filled: a hole bridged by a straight chord would make its heights look narrower than they
+    are and pull a flat girth minimum onto it. With ``centre`` on the mid-sagittal plane (x = 0) a hole
+    takes the mirror image of the other side first (a hole over the whole minimum would be filled
+    by a straight line in height, wider than the body there); what stays missing (a hole on the
+    mid-plane, or on both sides) is interpolated along the height, then around.
+    Rows follow ``loops`` (None: a height with no whole section, filled the same way)."""
+    ang = (np.arange(n_dirs) + 0.5) * (2.0 * np.pi / n_dirs)
+    dirs = np.column_stack((np.cos(ang), np.sin(ang)))
+    r = np.full((len(loops), n_dirs), np.nan)
+    for i, lp in enumerate(loops):
+        if lp is not None:
+            r[i] = _outer_radii(lp, centre, dirs)
+    if abs(float(centre[0])) < 1e-9 and n_dirs % 2 == 0:  # x → −x: direction bin k ↔ n/2 − 1 − k
+        mirror = r[:, (n_dirs // 2 - 1 - np.arange(n_dirs)) % n_dirs]
+        r = np.where(np.isfinite(r), r, mirror)
+    rows = np.arange(len(loops))
+    for k in range(n_dirs):  # along the height first: a scanner hole is a disc, whole above and below
+        ok = np.isfinite(r[:, k])
+        if 2 <= ok.sum() < len(rows):
+            r[~ok, k] = np.interp(rows[~ok], rows[ok], r[ok, k])
+    for i in range(len(rows)):  # what is left (a hole reaching past the map's ends): around the section
+        ok = np.isfinite(r[i])
+        if 2 <= ok.sum() < n_dirs:
+            r[i, ~ok] = np.interp(ang[~ok], ang[ok], r[i, ok], period=2.0 * np.pi)
+    return r
+
+
+def radial_points(r_row: np.ndarray, centre: np.ndarray) -> np.ndarray:
+    """The (x, z) polygon of one row of ``radial_map``."""
+    n = len(r_row)
+    ang = (np.arange(n) + 0.5) * (2.0 * np.pi / n)
+    return centre + r_row[:, None] * np.column_stack((np.cos(ang), np.sin(ang)))
 
 
 def _natural_waist(ys: np.ndarray, girth_m: np.ndarray, band: tuple[float, float]) -> tuple[float, str]:

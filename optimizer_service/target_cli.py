@@ -39,28 +39,48 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    written: list[Path] = []
+    try:
+        return _run(parser, args, written)
+    except (KeyboardInterrupt, ImportError) as exc:  # Ctrl-C: no traceback, no half-written target left
+        # Ctrl-C while Open3D's extension loads surfaces as an ImportError caused by it
+        if not isinstance(exc, KeyboardInterrupt) and not isinstance(exc.__cause__, KeyboardInterrupt):
+            raise
+        for p in written:
+            p.unlink(missing_ok=True)
+        print(f"{PROG}: interrupted; nothing written", file=sys.stderr)
+        return 130
+
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, written: list[Path]) -> int:
     # heavy imports after the arguments are known good: a typo answers at once
+    import open3d  # noqa: F401  (loaded here, before "reading": the registration needs it anyway)
+
     from shared.config import load_rig
     from shared.geometry import MESH_SUFFIXES, save_mesh
 
-    from .targets import load_target, registration_record
+    from .targets import load_target, registration_record, resolve_target
     if args.out.suffix.lower() not in MESH_SUFFIXES:
         parser.error(f"--out {args.out}: not a mesh file name (use one of {', '.join(sorted(MESH_SUFFIXES))})")
     if not args.out.parent.is_dir():
         parser.error(f"--out {args.out}: folder {args.out.parent} does not exist")
     try:
         rig = load_rig(args.rig)
-        loaded = load_target(args.scan, rig, units=args.units, full_body=True)
+        scan = resolve_target(args.scan)
+        print(f"{PROG}: reading {scan} (registering a full body takes a few seconds)", flush=True)
+        loaded = load_target(str(scan), rig, units=args.units, full_body=True)
     except (MannequinError, ValueError, OSError) as exc:
         print(f"{PROG}: error: {exc}", file=sys.stderr)
         return 2
     for line in loaded.notices:
         print(f"  {line}")
+    written.append(args.out)
     save_mesh(args.out, loaded.mesh)
     report = registration_record(loaded)
     report["target"] = str(args.out)
     report["rig"] = {"name": rig.name, "roi_x_range_m": list(rig.roi.x_range_m), "roi_y_range_m": list(rig.roi.y_range_m)}
     json_path = args.out.with_suffix(".json")
+    written.append(json_path)
     json_path.write_text(json.dumps(report, indent=1))
     reg = loaded.registration
     g = ", ".join(f"{k} {v * 100:.1f} cm" for k, v in reg.girths_m.items())
@@ -68,6 +88,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"  report: {json_path}")
     if args.picture:
         png = args.out.with_suffix(".png")
+        written.append(png)
         draw(loaded, rig, png)
         print(f"  picture: {png}")
     return 0

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from optimizer_service.anatomy import RegistrationError, cut_roi, register_body
+from optimizer_service.anatomy import (RegistrationError, Slicer, cut_roi, hull_perimeter, radial_map, radial_points,
+                                       register_body, torso_loop)
 from optimizer_service.objective import Target
 from shared.geometry import Mesh, bodies_dir, load_mesh, make_transform, pose_delta, rotation_about
 
@@ -84,3 +85,38 @@ def test_upper_body_only_is_refused(full_body):
     t = body.triangles[body.vertices[body.triangles].mean(axis=1)[:, 1] > -0.35]
     with pytest.raises(RegistrationError, match="long axis spans"):
         register_body(Mesh(body.vertices, t))
+
+
+def _side_hole(body: Mesh, y_m: float, radius_m: float, slicer: Slicer | None = None) -> Mesh:
+    """The body with a round hole on its left side at height ``y_m`` (a scanner's blind spot)."""
+    lp = torso_loop((slicer or Slicer(body.vertices, body.triangles)).section(y_m))
+    x, z = lp.xz[np.argmax(lp.xz[:, 0])]
+    cen = body.vertices[body.triangles].mean(axis=1)
+    keep = np.linalg.norm(cen - [x, y_m, z], axis=1) > radius_m
+    return Mesh(body.vertices, body.triangles[keep])
+
+
+def test_a_hole_is_filled_from_the_mirror_side_not_bridged(full_body):
+    body = full_body("dev_05")
+    s_clean = Slicer(body.vertices, body.triangles)
+    holed = _side_hole(body, 0.0, 0.035, s_clean)
+    ys = np.arange(-0.02, 0.0201, 0.005)
+    s_cut = Slicer(holed.vertices, holed.triangles)
+    clean = [torso_loop(s_clean.section(float(y))) for y in ys]
+    cut = [torso_loop(s_cut.section(float(y))) for y in ys]
+    assert all(lp.gaps is None for lp in clean)
+    assert all(lp.stitched and lp.gaps.sum() == 1 for lp in cut)  # one chord, across the hole
+    axis = np.array([0.0, np.median([lp.centroid()[1] for lp in clean])])
+    r_clean, r_cut = radial_map(clean, axis), radial_map(cut, axis)
+    assert np.isfinite(r_cut).all()
+    assert np.abs(r_cut - r_clean).max() < 0.002  # the body is nearly symmetric; a chord is off by ~1 cm
+    for a, b, lp in zip(r_clean, r_cut, cut):
+        g_clean, g_cut = hull_perimeter(radial_points(a, axis)), hull_perimeter(radial_points(b, axis))
+        assert abs(g_cut - g_clean) < 0.3e-3 < abs(lp.hull_perimeter_m() - g_clean)
+
+
+def test_a_hole_over_the_waist_does_not_move_the_origin(full_body):
+    # 7 cm across the flat girth minimum: bridged by chords, it pulled the waist 8 mm up
+    reg = register_body(_side_hole(full_body("dev_05"), 0.0, 0.035))
+    angle_deg, origin_mm = pose_delta(reg.transform)
+    assert angle_deg < 1.0 and origin_mm < 2.5, (angle_deg, origin_mm)

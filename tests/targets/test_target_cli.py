@@ -55,3 +55,18 @@ def test_bad_input_in_process_exits_2_with_one_line(tmp_path, capsys):
         err = capsys.readouterr().err.strip().splitlines()
         assert code == 2 and len(err) == 1 and why in err[0], (args, err)
         assert not (tmp_path / "x.ply").exists()
+
+
+def test_ctrl_c_is_one_line_exit_130_and_leaves_no_target(tmp_path):
+    import signal
+
+    from tests.support import Proc
+
+    out = tmp_path / "t.ply"
+    proc = Proc(mannequin("target", "dev_04_full", "--out", str(out), "--picture"), "target", tmp_path)
+    proc.wait_for(r"reading .*dev_04_full\.ply", 120)  # Open3D is loaded, the registration has begun
+    proc.signal(signal.SIGINT)
+    assert proc.popen.wait(60) == 130, proc.output
+    proc.stop()
+    assert "interrupted; nothing written" in proc.output and "Traceback" not in proc.output, proc.output
+    assert not list(tmp_path.glob("t.*"))
