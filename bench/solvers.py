@@ -210,7 +210,7 @@ def _dfo(name, solver, sampler, plant, rig, budget):
         if np.any(a < lo - 1e-9) or np.any(a > hi + 1e-9):
             raise AssertionError(f"{name} proposed {a.tolist()} outside the limits")
         a = np.minimum(np.maximum(a, lo), hi)  # round-off only (checked above)
-        o = observe(sampler, plant.actuate(a))
+        o = observe(sampler, plant.actuate(a), noise=False)
         if params is None:
             params = PoseParams(np.eye(4), o.points_m[obj.mask].mean(axis=0), solver.pose.mode,
                                 np.radians(rig.optimizer.pose_bound_deg), rig.optimizer.pose_bound_mm)

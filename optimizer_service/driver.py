@@ -63,7 +63,7 @@ def drive(solver: Solver, plant: Plant, sampler: Sampler, *, on_record: Callable
                 break
             measurement = plant.actuate(trial.a_kpa)
             performed += 1
-            rec = solver.tell(observe(sampler, measurement))
+            rec = solver.tell(observe(sampler, measurement, noise=solver.measures_noise))
             if on_record is not None:
                 on_record(rec)
     except MannequinError as exc:

@@ -260,6 +260,8 @@ class ModelObjective:
 class ResidualSolver(Solver):
     """Base of ``lm`` and ``model``: pose in the least squares, secant Jacobian, noise-floor stop."""
 
+    measures_noise = True  # the noise floor of the stop
+
     def __init__(self, *args, **kwargs) -> None:
         super().__init__(*args, **kwargs)
         self.params: PoseParams | None = None

@@ -148,7 +148,9 @@ class Sampler:
 
     def fit(self, points_m: np.ndarray) -> SplineSurface:
         """Penalised least-squares B-spline fit of z over (u, v) to the scan points in the RoI."""
-        p = self.crop(points_m)
+        return self._fit_cropped(self.crop(points_m))
+
+    def _fit_cropped(self, p: np.ndarray) -> SplineSurface:
         uv, z = self.roi.to_uv(p), p[:, 2]
         a = tensor_design(uv[:, 0], uv[:, 1], self.knots_u, self.knots_v)
         n_coef = a.shape[1]
@@ -164,26 +166,29 @@ class Sampler:
     def sample(self, points_m: np.ndarray, normals=None) -> Samples:
         """Fit, sample the fixed grid and project each sample onto the measured surface."""
         p = self.crop(points_m)
-        surface = self.fit(p)
+        surface = self._fit_cropped(p)
         uv = self.grid_uv
         s = surface.points(uv)
         n = surface.normals(uv)
         tree = cKDTree(p)
         dist, idx = tree.query(s, k=self.project_k, distance_upper_bound=self.project_radius_m)
-        valid = np.isfinite(dist)
-        enough = valid.sum(axis=1) >= 4
+        valid = np.isfinite(dist)  # a neighbour beyond the radius comes back as inf, index len(p)
+        count = valid.sum(axis=1)
+        enough = count >= 4
+        # The local plane of each sample's neighbours, all samples at once: the weighted centroid and
+        # scatter matrix, whose eigenvector of the smallest eigenvalue is the plane's normal (the last
+        # right singular vector of the centred points).
+        w = valid.astype(np.float64)
+        q = p[np.where(valid, idx, 0)]  # (n, k, 3)
+        c = (w[:, :, None] * q).sum(axis=1) / np.maximum(count, 1)[:, None]
+        d = (q - c[:, None, :]) * w[:, :, None]
+        _, vecs = np.linalg.eigh(np.einsum("nki,nkj->nij", d, d))
+        normal = vecs[:, :, 0]
+        normal *= np.where(np.einsum("ni,ni->n", normal, n) < 0, -1.0, 1.0)[:, None]
+        # Only trust the local plane if it agrees with the fitted surface (not a fold or outlier clump).
+        enough &= np.einsum("ni,ni->n", normal, n) >= 0.8
         out_p = s.copy()
-        for j in np.flatnonzero(enough):
-            q = p[idx[j, valid[j]]]
-            c = q.mean(axis=0)
-            _, _, vt = np.linalg.svd(q - c, full_matrices=False)
-            normal = vt[2]
-            if normal @ n[j] < 0:
-                normal = -normal
-            # Only trust the local plane if it agrees with the fitted surface (not a fold or outlier clump).
-            if normal @ n[j] < 0.8:
-                enough[j] = False
-                continue
-            out_p[j] = s[j] - ((s[j] - c) @ normal) * normal
+        shift = np.einsum("ni,ni->n", s - c, normal)
+        out_p[enough] = s[enough] - shift[enough, None] * normal[enough]
         # Normals stay the spline's: smoother than local planes of noisy points, and defined in holes.
         return Samples(points_m=out_p, normals=n, uv=uv.copy(), projected=enough)

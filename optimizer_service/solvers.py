@@ -128,6 +128,8 @@ class Solver:
     """Base: the ask/tell machinery, measuring, re-posing and the result."""
 
     name = "base"
+    # whether observe() measures the samples' noise for this solver (two more samplings per scan)
+    measures_noise = False
 
     def __init__(self, objective: Objective, pose: PoseEstimator, min_kpa, max_kpa, initial_kpa,
                  options: SolverOptions = SolverOptions()) -> None:
@@ -542,7 +544,7 @@ def run(solver: Solver, plant: Plant, sampler: Sampler, on_record: Callable[[Rec
         if should_stop is not None and should_stop():
             solver.reason = "stopped"
             break
-        rec = solver.tell(observe(sampler, plant.actuate(trial.a_kpa)))
+        rec = solver.tell(observe(sampler, plant.actuate(trial.a_kpa), noise=solver.measures_noise))
         if on_record is not None:
             on_record(rec)
     return solver.result()
