@@ -858,15 +858,18 @@ def run_sequence(rig: RigConfig, plant, pressures: np.ndarray, n_fit: int, say: 
     """The designed sequence on the plant; however it ends, the rig is brought to rest (``driver.rest_plant``,
     vented over Zenoh) and the plant closed. Returns (fit shots, held-out shots, how the rig was left); an
     exception carries the rest in ``exc.rest``."""
-    from .driver import rest_plant
+    from .driver import NO_REST, rest_plant
 
     try:
         fit_shots = acquire(rig, plant, pressures[:n_fit], "fit", say, should_stop)
         held = acquire(rig, plant, pressures[n_fit:], "held-out", say, should_stop)
     except BaseException as exc:
-        say("bringing the rig to rest ...")
-        exc.rest = rest_plant(plant)
-        say(f"rig {exc.rest}")
+        if callable(getattr(plant, "rest", None)):
+            say("bringing the rig to rest ...")
+        rest = rest_plant(plant)
+        if rest != NO_REST:  # a plant that holds pressure: say how it was left, in the error line too
+            exc.rest = rest
+            say(f"rig {rest}")
         plant.close()
         raise
     rest = rest_plant(plant)
