@@ -69,6 +69,33 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
         items[n_long:] = quick + rest
 
 
+# MANNEQUIN_TEST_CPU=FILE appends one JSON line per test phase: its wall time and the CPU seconds it
+# cost this worker and the child processes it reaped (a module fixture's services are counted at its
+# teardown). CPU does not stretch with the machine's load as wall time does, so it is what to cut.
+_CPU_LOG = os.environ.get("MANNEQUIN_TEST_CPU")
+
+
+if _CPU_LOG:
+    import json
+    import resource
+    import time
+
+    def _cpu_s() -> float:
+        own, kids = resource.getrusage(resource.RUSAGE_SELF), resource.getrusage(resource.RUSAGE_CHILDREN)
+        return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+    @pytest.hookimpl(wrapper=True)
+    def pytest_runtest_protocol(item, nextitem):
+        wall, cpu = time.monotonic(), _cpu_s()
+        try:
+            return (yield)
+        finally:
+            with open(_CPU_LOG, "a") as f:
+                f.write(json.dumps({"test": item.nodeid, "wall_s": round(time.monotonic() - wall, 3),
+                                    "cpu_s": round(_cpu_s() - cpu, 3),
+                                    "worker": os.environ.get("PYTEST_XDIST_WORKER", "")}) + "\n")
+
+
 @pytest.fixture
 def router(tmp_path):
     """Start ``mannequin router`` on a free port; yields its endpoint, e.g. ``tcp/127.0.0.1:40123``."""
