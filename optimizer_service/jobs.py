@@ -95,6 +95,7 @@ class Job:
         self.started_ns = now_ns()
         self.ended_ns = 0
         self.result: msg.JobResult | None = None
+        self._final_counts: tuple[int, int] | None = None  # (actuations, steps) once released
 
     @classmethod
     def from_run_folder(cls, run: RunFolder, live_rig: RigConfig, plant: Plant, **kw) -> "Job":
@@ -134,11 +135,25 @@ class Job:
         self.run_folder.note(f"resumed after {self.replayed} logged actuations")
         return self.replayed
 
+    def release(self) -> None:
+        """Drop what only the run needed (solver, sampler, plant, target) once it has ended; status() still answers.
+
+        A job's objects hold reference cycles (the solver is a generator bound to itself, the model
+        solver's closures, matplotlib's figures, the plant's callbacks), so only the interpreter's full
+        collection frees them; a long-lived service runs that one rarely. The job service calls this,
+        then ``gc.collect()``, when a job's thread ends (bench/job_memory.py measures why).
+        """
+        if self.setup is not None:
+            self._final_counts = (len(self.setup.solver.history), self.setup.solver.steps)
+        self.setup = self.plant = self.target = None
+        self.last = None if self.last is None else dataclasses.replace(self.last, obs=None)
+
     def status(self) -> msg.JobStatus:
         last = self.last
+        actuations, steps = self._final_counts or (len(self.solver.history), self.solver.steps)
         return msg.JobStatus(job_id=self.spec.job_id, state=self.state, solver=self.spec.solver,
-                             target_name=self.spec.target_name, actuations=len(self.solver.history),
-                             steps=self.solver.steps, D=None if last is None else float(last.D),
+                             target_name=self.spec.target_name, actuations=actuations,
+                             steps=steps, D=None if last is None else float(last.D),
                              mean_err_mm=None if last is None else float(last.mean_err_mm),
                              max_err_mm=None if last is None else float(last.max_err_mm),
                              message=msg.bounded_text(self.message),

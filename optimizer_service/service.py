@@ -10,6 +10,7 @@ thread, never answered inside a Zenoh callback.
 from __future__ import annotations
 
 import argparse
+import gc
 import sys
 import threading
 import uuid
@@ -35,6 +36,16 @@ SERVICE = "optimizer"
 
 def new_job_id() -> str:
     return f"job-{now_ns() // 1_000_000_000}-{uuid.uuid4().hex[:6]}"
+
+
+def release_job(job: Job) -> int:
+    """Free a finished job's memory (its status stays); returns the unreachable objects collected.
+
+    A job's objects are cyclic garbage once it ends, and only the interpreter's full collection frees
+    them: rare in a long-lived process, so each job's tens of MB stayed (docs/BENCHMARKS.md, soak).
+    """
+    job.release()
+    return gc.collect()
 
 
 class _ResumeFailed(Exception):
@@ -233,11 +244,14 @@ class OptimizerService:
         self.progress.put(msg.encode(result))
         print(f"mannequin optimizer: job {job.spec.job_id} {result.state} after {result.actuations} actuations"
               f"{': ' + result.reason if result.reason else ''}", flush=True)
-        if job.rig.jobs.refit_calibration and self.rig_path is not None and result.actuations:
-            from .calibration import refit_after_job  # opt-in ([jobs] refit_calibration): the next job plans on it
+        try:
+            if job.rig.jobs.refit_calibration and self.rig_path is not None and result.actuations:
+                from .calibration import refit_after_job  # opt-in ([jobs] refit_calibration): the next job plans on it
 
-            refit_after_job(job.rig, self.rig_path, job.run_folder.path,
-                            progress=lambda text: print(f"mannequin optimizer: {text}", flush=True))
+                refit_after_job(job.rig, self.rig_path, job.run_folder.path,
+                                progress=lambda text: print(f"mannequin optimizer: {text}", flush=True))
+        finally:
+            release_job(job)
 
     def status(self) -> msg.ServiceStatus:
         info = {"run_root": str(self.run_root), "rejected": self.rejected}
