@@ -278,6 +278,10 @@ def _device_check(rig, fw, mode, faults, via, board_address=None) -> Check:
     dev = rig.serial.device
     if fw is None:
         why = "; ".join(f"{k}: {v}" for k, v in faults.items()) or f"mode {mode}"
+        if "exclusively lock" in why:  # the bridge's transport opens the port exclusively
+            return failed("device", f"{rig.serial.port} is held by another process ({via}: {why})",
+                          f"a bridge not on this Zenoh network? stop it (fuser -v {rig.serial.port} names it), or "
+                          "point the doctor at its router (--connect) to ask that bridge instead")
         return failed("device", f"{dev} on {rig.serial.port} did not answer the handshake ({via}: {why})",
                       "check the cable, the baud rate ([serial] baud) and that the firmware is flashed")
     if fw["n_channels"] <= top:

@@ -101,8 +101,10 @@ class SerialLink:
     # -- the reader thread --------------------------------------------------------------------------
     def _open(self) -> bool:
         try:
+            # exclusive: a second bridge (or mannequin doctor's own handshake) on a port one already holds
+            # is refused instead of splitting its bytes (flock; pyserial URLs like loop:// ignore it)
             port = serial.serial_for_url(self.cfg.port, baudrate=self.cfg.baud, timeout=self.cfg.timeout_s,
-                                         write_timeout=self.cfg.write_timeout_s)
+                                         write_timeout=self.cfg.write_timeout_s, exclusive=True)
             port.reset_input_buffer()
         except (serial.SerialException, OSError, ValueError) as exc:
             self.last_error = f"cannot open {self.cfg.port}: {exc}"

@@ -193,3 +193,30 @@ def test_bad_arguments_are_one_line_and_no_stack_fails_fast_with_fixes(tmp_path,
     fails = [line for line in lines if line.startswith("FAIL")]
     assert [f.split(":")[0] for f in fails] == ["FAIL serial port", "FAIL zenoh router", "FAIL device", "FAIL scanner"]
     assert all(" -- fix: " in f for f in fails) and "failed: serial port, zenoh router, device, scanner" in lines[-1]
+
+
+def test_a_port_a_bridge_holds_is_named_and_that_bridge_keeps_its_link(tmp_path):
+    """No bus to ask (router unreachable) while a bridge holds the port: the doctor's own handshake is
+    refused by the port's exclusive lock and says so; the running bridge's link is untouched."""
+    import msgspec
+
+    from deploy.doctor import _device_direct
+    from firmware_bridge.bridge import Bridge
+    from simulation.openpneu_emulator import make_emulator
+    from tests.support import wait_until
+
+    r = msgspec.structs.replace
+    rig = load_rig(_rig_copy(tmp_path, "held"))
+    rig = r(rig, serial=r(rig.serial, hello_retry_s=0.1))
+    with make_emulator(rig):
+        bridge = Bridge(rig).start()
+        try:
+            wait_until(lambda: bridge.supervisor.mode == "inactive", 20, "the bridge's handshake")
+            before = bridge.status()["link"]
+            check, _ = _device_direct(rig, 2.0)
+            after = bridge.status()
+        finally:
+            bridge.stop()
+    assert check.status == "FAIL" and "held by another process" in check.detail and "fuser" in check.fix, check.line()
+    assert after["mode"] == "inactive" and not after["faults"]
+    assert after["link"]["disconnects"] == before["disconnects"] and after["link"]["crc_errors"] == before["crc_errors"]
