@@ -15,6 +15,7 @@ import argparse
 import dataclasses
 import signal
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -58,22 +59,75 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 class Clock:
-    """Elapsed time and an estimate of what is left, from the actuations done and the budget."""
+    """Elapsed time and an estimate of what is left, from the actuations done and the budget.
+
+    The estimate is the mean time per actuation so far times the actuations left in the budget: an
+    upper bound, since the solver may stop before the budget is used.
+    """
 
     def __init__(self, t0: float, budget: int):
         self.t0 = t0
         self.budget = budget
         self.first_s: float | None = None
         self.first: msg.JobProgress | None = None
+        self.last_s: float | None = None
+        self.done = 0
+
+    def left_s(self, now: float) -> float | None:
+        if self.first_s is None or self.done < 2:
+            return None
+        per_s = (self.last_s - self.first_s) / (self.done - 1)
+        return max(per_s * (self.budget - self.done) - (now - self.last_s), 0.0)
 
     def __call__(self, update: msg.JobProgress) -> str:
         now = time.monotonic()
         if self.first is None:
             self.first, self.first_s = update, now
-        done = max(update.actuation, 1)
-        per_s = (now - self.first_s) / (done - 1) if done > 1 else None
-        left = "" if per_s is None else f", ~{per_s * max(self.budget - done, 0):.0f} s left"
-        return f"[{now - self.t0:4.0f} s{left}]"
+        self.done, self.last_s = max(update.actuation, 1), now
+        left = self.left_s(now)
+        return f"[{now - self.t0:4.0f} s" + ("" if left is None else f", at most ~{left:.0f} s left") + "]"
+
+
+class LiveLine:
+    """The status line under the output: what runs now, the time elapsed, and the estimate of what is left,
+    redrawn every second (rows are printed above it)."""
+
+    def __init__(self, console: Console, t0: float):
+        self.console, self.t0 = console, t0
+        self.phase = ""
+        self.clock: Clock | None = None
+        self._stop = threading.Event()
+        self._status = None
+        self._thread: threading.Thread | None = None
+
+    def text(self) -> str:
+        now = time.monotonic()
+        left = None if self.clock is None else self.clock.left_s(now)
+        est = "" if left is None else f", at most ~{left:.0f} s left"
+        if self.clock is not None and left is None:
+            est = ", estimate after the second actuation"
+        return f"{self.phase} [{now - self.t0:.0f} s elapsed{est}]"
+
+    def set(self, phase: str) -> None:
+        self.phase = phase
+        if self._status is not None:
+            self._status.update(self.text())
+
+    def __enter__(self) -> "LiveLine":
+        self._status = self.console.status(self.text())
+        self._status.__enter__()
+        self._thread = threading.Thread(target=self._run, name="demo-clock", daemon=True)
+        self._thread.start()
+        return self
+
+    def _run(self) -> None:
+        while not self._stop.wait(1.0):
+            self._status.update(self.text())
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self._status.__exit__(*exc)
 
 
 def zero_pressure_error(session, keys: Keys, rig, target, pose_mode: str) -> tuple[float, float]:
@@ -177,37 +231,52 @@ def main(argv: list[str] | None = None) -> int:
 
     signal.signal(signal.SIGTERM, on_signal)
     code = 1
+    live = LiveLine(console, t0)
     try:
-        with console.status("starting sim, bridge, scanner and optimizer ..."):
+        with live:
+            live.set("starting sim, bridge, scanner and optimizer")
             stack.start()
             if not stack.wait_ready(180):
                 states = {n: s.state for n, s in stack.states().items()}
                 raise MannequinError(f"the stack did not come up: {states} (see {log_path})")
-        console.print(f"stack ready in {time.monotonic() - t0:.0f} s: {', '.join(s.name for s in specs)} on "
-                      f"{args.endpoint}")
-        keys = Keys(rig.name)
-        solver = args.solver or rig.optimizer.solver
-        with ServiceSession("demo", keys, make_zenoh_config(mode="client", connect=[args.endpoint], listen=[])) as ss:
-            with console.status("scanning the rig at rest ..."):
+            console.print(f"stack ready in {time.monotonic() - t0:.0f} s: {', '.join(s.name for s in specs)} on "
+                          f"{args.endpoint}")
+            keys = Keys(rig.name)
+            solver = args.solver or rig.optimizer.solver
+            with ServiceSession("demo", keys, make_zenoh_config(mode="client", connect=[args.endpoint],
+                                                                listen=[])) as ss:
+                live.set("scanning the rig at rest")
                 zero_given = zero_pressure_error(ss.session, keys, rig, target, args.pose_mode)
-            console.print(f"at zero pressure, in the target's given frame: mean {zero_given[0]:.2f} mm, "
-                          f"max {zero_given[1]:.1f} mm [{time.monotonic() - t0:.0f} s]")
-            reply = request(ss.session, keys, msg.JobSubmit(
-                target=target.to_message(), target_name=loaded.path.stem, solver=solver,
-                options={"max_actuations": args.max_actuations}, max_steps=args.max_steps,
-                pose_mode=args.pose_mode), timeout_s=30.0)
-            if not reply.ok:
-                raise MannequinError(f"the optimizer refused the job: {plain_reason(reply.reason)}")
-            console.print(f"job {reply.job.job_id} running; every row is one actuation of the rig "
-                          "[elapsed, estimate of what is left]")
-            clock = Clock(t0, args.max_actuations)
-            res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout, on_progress=clock)
+                console.print(f"at zero pressure, in the target's given frame: mean {zero_given[0]:.2f} mm, "
+                              f"max {zero_given[1]:.1f} mm [{time.monotonic() - t0:.0f} s]")
+                reply = request(ss.session, keys, msg.JobSubmit(
+                    target=target.to_message(), target_name=loaded.path.stem, solver=solver,
+                    options={"max_actuations": args.max_actuations}, max_steps=args.max_steps,
+                    pose_mode=args.pose_mode), timeout_s=30.0)
+                if not reply.ok:
+                    raise MannequinError(f"the optimizer refused the job: {plain_reason(reply.reason)}")
+                console.print(f"job {reply.job.job_id} running; every row is one actuation of the rig "
+                              "[elapsed, estimate of what is left]")
+                clock = live.clock = Clock(t0, args.max_actuations)
+                live.set(f"{solver}: " + ("planning on the rig's skin model, then actuation 1"
+                                          if solver == "model" else "actuation 1"))
+
+                def on_progress(update: msg.JobProgress) -> str:
+                    row = clock(update)
+                    live.set(f"{solver}: actuation {update.actuation + 1} of at most {args.max_actuations}")
+                    return row
+
+                res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout, on_progress=on_progress)
         console.print(errors_table(zero_given, clock.first, res, args.pose_mode))
         report = Path(res.run_dir)
         pictures = sorted(p.name for p in report.glob("*.png"))
         console.print(f"run folder: {report}" + (f" (pictures: {', '.join(pictures)})" if pictures else ""))
         console.print(f"demo finished in {time.monotonic() - t0:.0f} s")
-        code = 0 if res.state == "done" else 1
+        if res.state == "cancelled":  # Ctrl-C during the job: follow() cancelled it and the rig was brought to rest
+            console.print(f"[yellow]interrupted: the job was cancelled ({res.rest or 'rig at rest'})")
+            code = 130
+        else:
+            code = 0 if res.state == "done" else 1
     except KeyboardInterrupt:
         console.print("[yellow]interrupted: stopping every service ...")
         code = 130

@@ -59,7 +59,11 @@ def health_line(service: str, info: dict) -> str:
         sp = info.get("setpoint_kpa") or []
         return f"mode {info.get('mode')}, faults {faults}, setpoint {[round(x, 2) for x in sp]} kPa"
     if service == "scanner":
-        return (f"{info.get('source')} at {info.get('rate_achieved_hz', 0):.1f}/{info.get('rate_hz', 0):g} Hz, "
+        if info.get("watched") is False:  # the live cloud is processed only for a subscriber
+            rate = f"{info.get('rate_hz', 0):g} Hz, live cloud idle (no subscriber; captures answered)"
+        else:
+            rate = f"{info.get('rate_achieved_hz', 0):.1f}/{info.get('rate_hz', 0):g} Hz"
+        return (f"{info.get('source')} at {rate}, "
                 f"drops {info.get('drops', 0)}" + (f", last error: {info['last_error']}" if info.get("last_error")
                                                      else ""))
     if service == "sim":

@@ -56,6 +56,7 @@ class ServicePlant(Plant):
         self.on_wait = on_wait or (lambda why: None)
         self.should_stop = should_stop or (lambda: False)
         self.sampler = sampler or Sampler(rig.roi)
+        self._regions: np.ndarray | None = None  # (n samples, k) membership, for the shape-settled test
         self._state: msg.BridgeState | None = None
         self._state_cond = threading.Condition()
         self.bad_states = 0  # bridge/state payloads that did not decode (skipped, counted)
@@ -259,12 +260,26 @@ class ServicePlant(Plant):
             cur = self._samples(nxt)
             frame = nxt
             if prev is not None and cur is not None:
-                change_mm = float(np.mean(np.linalg.norm(cur - prev, axis=1))) * 1000.0
+                change_mm = self._shape_change_mm(prev, cur)
                 if change_mm <= self.cfg.shape_tol_mm:
                     return frame
             prev = cur
         self.on_wait(f"shape did not settle within {self.cfg.shape_timeout_s:g} s: using the last scan")
         return frame
+
+    def _shape_change_mm(self, prev: np.ndarray, cur: np.ndarray) -> float:
+        """The largest over chamber regions of the region's median sample change (mm).
+
+        A median, not a mean: on a still skin the samples at the RoI's side edges (where the scan thins
+        out) jump by 1-13 mm between fused captures, and their mean kept a settled shape "moving" for
+        many captures. Per region, so one small chamber still moving is not outvoted by the rest.
+        """
+        if self._regions is None or len(self._regions) != len(cur):
+            from .objective import region_weights
+
+            self._regions = region_weights(self.sampler.grid_uv, self.rig.chambers) > 0
+        change = np.linalg.norm(cur - prev, axis=1) * 1000.0
+        return max(float(np.median(change[r])) for r in self._regions.T if r.any())
 
     def _samples(self, frame: msg.CloudFrame) -> np.ndarray | None:
         try:

@@ -122,7 +122,7 @@ class ScannerService:
         self.counters: dict[str, Any] = {
             "frames": 0, "published": 0, "errors": 0, "captures_ok": 0, "captures_failed": 0,
             "surfaces": 0, "last_error": "", "state": "starting", "last_stamp_ns": 0, "last_points": 0,
-            "process_ms": 0.0, "source_skipped": 0,
+            "process_ms": 0.0, "source_skipped": 0, "unwatched": 0, "watched": False,
         }
         self._seq = 0
         self.source = make_source(rig, self._on_source_error, self._latest_surface)
@@ -274,6 +274,10 @@ class ScannerService:
             if item is None:
                 continue
             seq, frame = item
+            if not self._watched():  # nobody subscribes to the live cloud: captures alone need processing
+                with self._lock:
+                    self.counters["unwatched"] += 1
+                continue
             t0 = time.perf_counter()
             try:
                 processed = process_cloud(frame.points, self.cfg, seed=seq)
@@ -288,6 +292,16 @@ class ScannerService:
                 self.counters["published"] += 1
                 self.counters["last_points"] = len(processed.points)
                 self.counters["process_ms"] = round((time.perf_counter() - t0) * 1000.0, 2)
+
+    def _watched(self) -> bool:
+        """Whether a subscriber matches scanner/cloud (processing a frame costs ~0.2 s of CPU)."""
+        try:
+            watched = bool(self.pub_cloud.matching_status.matching)
+        except Exception:  # session closing, or a Zenoh without matching status: keep publishing
+            watched = True
+        with self._lock:
+            self.counters["watched"] = watched
+        return watched
 
     # ---------------------------------------------------------------------------------------------
     # queries

@@ -400,7 +400,7 @@ class JobsConfig(Section):
 
     setpoint_timeout_s: Annotated[float, _m("wait for the bridge to acknowledge a setpoint", gt=0.0)] = 5.0
     settle_timeout_s: Annotated[float, _m("wait for the bridge's settled signal", gt=0.0)] = 60.0
-    shape_tol_mm: Annotated[float, _m("shape settled: mean sample change between consecutive captures",
+    shape_tol_mm: Annotated[float, _m("shape settled: median sample change between captures, in every region",
                                       gt=0.0)] = 0.25
     shape_interval_s: Annotated[float, _m("time between the captures compared for shape settling", gt=0.0)] = 0.5
     shape_timeout_s: Annotated[float, _m("give up waiting for the shape to settle (then use the last scan)",

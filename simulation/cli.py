@@ -63,7 +63,10 @@ def surface_message(seq: int, snap: WorldSnapshot, name: str,
     if core is not None:
         v, t = np.vstack((v, core[0])), np.vstack((t, core[1] + len(snap.vertices_m)))
     mesh = msg.MeshData(vertices=msg.NDArray.from_numpy(v), triangles=msg.NDArray.from_numpy(t), name=name)
-    return msg.SimSurface(seq=seq, stamp_ns=now_ns(), mesh=mesh,
+    # stamped when the shape held: while a re-solve is pending, at the moment the
+    # pressures left the last equilibrium, so a capture "after" a settle never sees the shape from before it
+    late_ns = int(max(snap.sim_time_s - snap.valid_s, 0.0) * 1e9) if np.isfinite(snap.valid_s) else 0
+    return msg.SimSurface(seq=seq, stamp_ns=now_ns() - late_ns, mesh=mesh,
                           pressure_kpa=[float(x) for x in snap.pressure_kpa], settled=snap.settled)
 
 

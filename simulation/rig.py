@@ -45,6 +45,9 @@ class WorldSnapshot:
     triangles: np.ndarray  # (M, 3) int32
     pressure_kpa: np.ndarray  # true pressures the equilibrium was solved for
     settled: bool  # visible shape within tolerance of the equilibrium
+    # monotonic time up to which the visible shape held for the true pressures: while a re-solve is
+    # pending the shape follows an equilibrium the pressures have left, so a scan of it is older than now
+    valid_s: float = float("-inf")
 
 
 class VirtualWorld:
@@ -60,7 +63,8 @@ class VirtualWorld:
         self.rig = rig
         self.model = skin_model_for(rig)
         self._pool: ProcessPoolExecutor | None = None
-        self._pending: tuple[Future, np.ndarray] | None = None
+        self._pending: tuple[Future, np.ndarray, float] | None = None
+        self._stale_since_s: float | None = None  # pressures left the solved-for ones (beyond the threshold)
         if background:
             self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
                                              initializer=_worker_init, initargs=(msgspec.json.encode(rig),))
@@ -77,7 +81,7 @@ class VirtualWorld:
         """Take the true pressures at monotonic wall time ``t_s``; re-solve if they moved; advance the lag."""
         p = np.clip(np.asarray(pressure_kpa, dtype=np.float64), 0.0, None)  # below atmosphere the skin rests
         if self._pool is not None:
-            self._update_background(p)
+            self._update_background(p, t_s)
         elif np.max(np.abs(p - self._solved_for)) > self.threshold_kpa:
             try:
                 state = self.model.solve(p, warm=True)
@@ -92,15 +96,17 @@ class VirtualWorld:
         if t_s >= self._t_s:
             self.settling.advance_to(t_s)
             self._t_s = t_s
+        valid_s = self._t_s if self._stale_since_s is None else min(self._stale_since_s, self._t_s)
         return WorldSnapshot(self._t_s, self.settling.visible_m.copy(), self.model.triangles,
-                             self._solved_for.copy(), bool(self.settling.settled()) and self._pending is None)
+                             self._solved_for.copy(), bool(self.settling.settled()) and self._pending is None,
+                             valid_s)
 
-    def _update_background(self, p: np.ndarray) -> None:
+    def _update_background(self, p: np.ndarray, t_s: float) -> None:
         if self._pending is not None and self._pending[0].done():
-            future, p_solved = self._pending
+            future, p_solved, asked_s = self._pending
             self._pending = None
             nodes, solve_s, error = future.result()
-            if nodes is None:
+            if nodes is None:  # still stale: the next update asks again
                 self.failed_solves += 1
                 self.last_error = error
             else:
@@ -108,8 +114,13 @@ class VirtualWorld:
                 self.last_solve_s = solve_s
                 self._solved_for = p_solved
                 self.settling.set_target(nodes)
+                # the new equilibrium is for the pressures of asked_s: if they moved on since, the shape is
+                # stale from then (conservative), else it holds now
+                self._stale_since_s = None if np.max(np.abs(p - p_solved)) <= self.threshold_kpa else asked_s
         if self._pending is None and np.max(np.abs(p - self._solved_for)) > self.threshold_kpa:
-            self._pending = (self._pool.submit(_worker_solve, p), p)
+            if self._stale_since_s is None:
+                self._stale_since_s = t_s
+            self._pending = (self._pool.submit(_worker_solve, p), p, t_s)
 
     def close(self) -> None:
         """Stop the worker process, if any."""

@@ -82,11 +82,14 @@ def test_background_solves_give_the_same_world(rig):
     inline, background = VirtualWorld(rig), VirtualWorld(rig, background=True)
     try:
         p = np.array([0.0, 7.0, 3.0, 6.0])
-        inline.update(p, 0.0)
-        background.update(p, 0.0)  # submits the solve; the visible shape stays where it was
-        wait_until(lambda: background.update(p, 0.0) and background.solves == 1, 60, "the background solve")
+        assert inline.update(p, 0.0).valid_s == 0.0  # solved at once: the shape holds now
+        assert background.update(np.zeros(rig.k), 0.0).valid_s == 0.0
+        # submits the solve; the visible shape stays where it was, and says since when it is stale
+        assert background.update(p, 1.0).valid_s == 1.0
+        assert background.update(p, 2.0).valid_s == 1.0
+        wait_until(lambda: background.update(p, 2.0) and background.solves == 1, 60, "the background solve")
         a, b = inline.update(p, 100.0), background.update(p, 100.0)
         np.testing.assert_allclose(a.vertices_m, b.vertices_m, atol=1e-9)
-        assert b.settled and background.failed_solves == 0
+        assert b.settled and background.failed_solves == 0 and b.valid_s == 100.0
     finally:
         background.close()
