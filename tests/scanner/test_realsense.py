@@ -54,9 +54,11 @@ def synthetic_depth_mm(ext: np.ndarray, rng, noise_mm: float = 0.4) -> np.ndarra
     a = K_PER_M * (d[..., 0] ** 2 + d[..., 1] ** 2)
     b = d[..., 2] + 2 * K_PER_M * (c[0] * d[..., 0] + c[1] * d[..., 1])
     cc = c[2] - Z0_M + K_PER_M * (c[0] ** 2 + c[1] ** 2)
-    disc = np.sqrt(b * b - 4 * a * cc)
+    disc2 = b * b - 4 * a * cc
+    hit = disc2 >= 0  # a ray that misses the surface has no depth (0, as the SDK marks it)
+    disc = np.sqrt(np.where(hit, disc2, 0.0))
     t = np.where(a > 1e-12, (-b - disc) / (2 * np.maximum(a, 1e-12)), -cc / b)
-    depth_mm = t * 1000.0 + rng.normal(0.0, noise_mm, t.shape)
+    depth_mm = np.where(hit, t * 1000.0 + rng.normal(0.0, noise_mm, t.shape), 0.0)
     return np.clip(np.round(depth_mm), 0, 65535).astype(np.uint16)
 
 
