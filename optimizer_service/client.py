@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -164,17 +165,48 @@ def _parser(prog: str, what: str, metavar: str, description: str, what_help: str
     return p
 
 
-def _submit_and_follow(args, make_request, prog: str) -> int:
+def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
+    """Check the arguments, build the request, submit it and follow the job.
+
+    ``precheck(rig)`` runs the quick local checks (exit 2 on a bad argument); ``make_request(rig)`` the
+    slow rest (reading a target mesh takes seconds under load), in a thread while the session opens
+    and looks for an optimizer, so "no optimizer" comes within seconds, not after the mesh is read.
+    """
     console = Console()
     try:
         rig = load_rig(args.rig)
-        req = make_request(rig)  # local checks first: nothing is sent on a bad argument
+        if precheck is not None:
+            precheck(rig)  # local checks first: nothing is sent on a bad argument
     except MannequinError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 2
+    built: dict = {}
+    done = threading.Event()
+
+    def build() -> None:
+        try:
+            built["req"] = make_request(rig)
+        except BaseException as exc:  # handed to the main thread
+            built["exc"] = exc
+        finally:
+            done.set()
+
+    threading.Thread(target=build, name="build-request", daemon=True).start()
     try:
         keys = Keys(rig.name)
         with ServiceSession(f"client-{int(time.time() * 1000) % 100000}", keys, zenoh_config_from_args(args, rig)) as ss:
+            if "optimizer" not in services_present(ss.session, keys, 2.0):
+                if not (done.is_set() and isinstance(built.get("exc"), MannequinError)):  # else: the bad argument
+                    raise ServiceUnavailable(f"no optimizer service on rig {keys.rig!r} (no health/optimizer "
+                                             "token): start the stack with `mannequin up`")
+            done.wait()
+            if "exc" in built:
+                exc = built["exc"]
+                if isinstance(exc, MannequinError):
+                    print(f"{prog}: {exc}", file=sys.stderr)
+                    return 2
+                raise exc
+            req = built["req"]
             reply = request(ss.session, keys, req)
             if not reply.ok:
                 print(f"{prog}: the optimizer refused the job: {plain_reason(reply.reason)}", file=sys.stderr)
@@ -188,7 +220,7 @@ def _submit_and_follow(args, make_request, prog: str) -> int:
 
 
 def run_main(argv: list[str] | None = None) -> int:
-    from .targets import UNITS, default_pose_mode, load_target, registration_json
+    from .targets import UNITS, default_pose_mode, load_target, registration_json, resolve_target
 
     p = _parser("mannequin run", "target", "TARGET",
                 "Submit a shape job for TARGET to a running stack (mannequin up) and follow it, one row per "
@@ -212,6 +244,17 @@ def run_main(argv: list[str] | None = None) -> int:
                    help="TARGET is a full-body scan (default: told from its size)")
     args = p.parse_args(argv)
 
+    def check(rig):
+        try:
+            resolve_target(args.target)
+        except MannequinError as exc:
+            raise UsageError(f"TARGET {args.target}: {exc}") from None
+        if args.initial is not None:
+            try:
+                rig.check_pressures(args.initial, what="--initial")
+            except ValueError as exc:
+                raise UsageError(str(exc)) from None
+
     def make(rig):
         try:
             loaded = load_target(args.target, rig, units=args.units, full_body=args.full_body)
@@ -221,17 +264,14 @@ def run_main(argv: list[str] | None = None) -> int:
             print(f"mannequin run: {note}", flush=True)
         initial = None
         if args.initial is not None:
-            try:
-                initial = [float(x) for x in rig.check_pressures(args.initial, what="--initial")]
-            except ValueError as exc:
-                raise UsageError(str(exc)) from None
+            initial = [float(x) for x in rig.check_pressures(args.initial, what="--initial")]
         options = {} if args.max_actuations is None else {"max_actuations": args.max_actuations}
         return msg.JobSubmit(target=loaded.mesh.to_message(), target_name=loaded.path.stem,
                              solver=args.solver or rig.optimizer.solver, options=options, initial_kpa=initial,
                              max_steps=args.max_steps, pose_mode=default_pose_mode(loaded, args.pose_mode),
                              target_registration=registration_json(loaded), reach=args.reach)
 
-    return _submit_and_follow(args, make, "mannequin run")
+    return _submit_and_follow(args, make, "mannequin run", precheck=check)
 
 
 def resume_main(argv: list[str] | None = None) -> int:
@@ -240,10 +280,11 @@ def resume_main(argv: list[str] | None = None) -> int:
                 "read it) and follow it like mannequin run.", "the job's run folder, as printed by mannequin run")
     args = p.parse_args(argv)
 
-    def make(rig):
-        folder = Path(args.run_dir).expanduser()
-        if not folder.is_dir():
+    def check(rig):
+        if not Path(args.run_dir).expanduser().is_dir():
             raise UsageError(f"RUN_DIR {args.run_dir}: no such folder")
-        return msg.JobResume(run_dir=str(folder.resolve()))
 
-    return _submit_and_follow(args, make, "mannequin resume")
+    def make(rig):
+        return msg.JobResume(run_dir=str(Path(args.run_dir).expanduser().resolve()))
+
+    return _submit_and_follow(args, make, "mannequin resume", precheck=check)
