@@ -48,6 +48,7 @@ def run(args) -> int:
         t0 = time.perf_counter()
         argv = ["--rig", str(model_path), "--plant-rig", str(plant_path), "--nodes", str(args.nodes),
                 "--actuations", str(args.actuations), "--holdout", str(args.holdout), "--seed", str(args.seed)]
+        argv += ["--no-drop"] if args.no_drop else []
         print("mannequin calibrate " + " ".join(argv), flush=True)
         code = calibration.main(argv)
         cal_file.write_text(json.dumps({"exit": code, "wall_s": time.perf_counter() - t0, "argv": argv}))
@@ -182,6 +183,7 @@ def main() -> int:
     p.add_argument("--actuations", type=int, default=9)
     p.add_argument("--holdout", type=int, default=4)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--no-drop", action="store_true", help="mannequin calibrate --no-drop (thickness fitted too)")
     p.add_argument("--pose-mode", default=None, choices=("free", "bounded", "fixed"),
                    help="the jobs' pose mode (default: the rig's); use a fresh OUT per mode (the caches do not say it)")
     p.add_argument("--out", default="/tmp/bench-calibration")

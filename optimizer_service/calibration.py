@@ -427,7 +427,7 @@ def screen_outliers(model: "ParamModel", fit_shots: list[Shot], heldout: list[Sh
 
 def fit(rig: RigConfig, fit_shots: list[Shot], heldout: list[Shot], *, nodes: int | None = None,
         groups=GROUPS, check=CANDIDATES, max_nfev: int = 8, refresh: int = 3, plant: str = "", runs=(),
-        progress: Callable[[str], None] | None = None) -> Fit:
+        progress: Callable[[str], None] | None = None, vif_limit: float = VIF_LIMIT) -> Fit:
     """Fit the parameters to ``fit_shots``, validate on ``heldout``; nothing is written."""
     from scipy.optimize import least_squares
 
@@ -446,7 +446,7 @@ def fit(rig: RigConfig, fit_shots: list[Shot], heldout: list[Shot], *, nodes: in
     base0, clouds0 = probe.predict(probe.x0, fit_shots)
     jac0 = probe.jacobian(probe.x0, fit_shots, base0, clouds0, say)
     cond = conditioning(jac0[np.repeat(np.tile(probe.mask, len(fit_shots)), 3)], probe.scale, probe.names)
-    kept = [c for c in check if cond.get(c, math.inf) <= VIF_LIMIT]
+    kept = [c for c in check if cond.get(c, math.inf) <= vif_limit]
     dropped = [c for c in check if c not in kept]
     if check:
         say("conditioning (variance inflation): " + ", ".join(f"{n} {v:.3g}" for n, v in cond.items()))
@@ -912,6 +912,9 @@ def calibrate_parser():
                    help="skin mesh resolution of the calibrated model (default: the rig's)")
     p.add_argument("--no-footprints", action="store_true", help="do not fit the chambers' footprint shifts")
     p.add_argument("--max-evals", type=int_at_least(2), default=8, help="least-squares evaluations at most")
+    p.add_argument("--no-drop", action="store_true",
+                   help="fit the thickness and the opening pressure even when the conditioning check would leave them "
+                        "at the model's value (their weak prior still bounds them)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the design and of the plant's noise")
     add_zenoh_arguments(p)
     return p
@@ -984,7 +987,8 @@ def main(argv: list[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, _raise_interrupt)
         groups = tuple(g for g in GROUPS if not (g == "footprints" and args.no_footprints))
         result = fit(rig, fit_shots, held, nodes=args.nodes, groups=groups, max_nfev=args.max_evals,
-                     plant=plant_name, runs=args.from_runs, progress=say)
+                     plant=plant_name, runs=args.from_runs, progress=say,
+                     vif_limit=math.inf if args.no_drop else VIF_LIMIT)
     except (Cancelled, KeyboardInterrupt) as exc:
         rest = getattr(exc, "rest", "")
         print(f"mannequin calibrate: cancelled{': rig ' + rest if rest else ''}; {untouched}", file=sys.stderr)

@@ -225,3 +225,11 @@ def test_a_scan_of_an_unsettled_skin_is_left_out_and_too_few_left_is_refused(set
     assert len(said) == 1 and said[0].startswith("left out fit actuation 9"), said
     with pytest.raises(cal.CalibrationError, match="too few consistent actuations left .*fit actuation 9"):
         cal.screen_outliers(model, fit_shots[:1] + [stale], held, said.append)
+
+
+def test_no_drop_fits_a_candidate_the_conditioning_check_would_leave_out(setup):
+    rig, fit_shots, held, _ = setup
+    res = cal.fit(rig, fit_shots, held, groups=("sensors",), check=("thickness_mm",), max_nfev=2,
+                  vif_limit=float("inf"))
+    assert "thickness_mm" in res.names and not res.calibration.dropped
+    assert res.calibration.conditioning["thickness_mm"] > cal.VIF_LIMIT  # the check alone would have dropped it
