@@ -30,6 +30,11 @@ PARTIAL_AREA = 0.7
 # The narrowest girth may lie this far outside the estimated band; it must rise this much on both sides.
 WAIST_MARGIN_M = 0.012
 WAIST_MIN_RISE_M = 0.0003
+# Girth minima closer than this in girth are one tie: 0.5 mm noise on the vertices of a ~1 cm mesh moves a
+# section's convex-hull girth by up to ~0.5 mm, correlated over 1–2 cm of height. Minima count as two
+# only when each is the lowest within WAIST_MINIMA_APART_M of it.
+WAIST_TIE_M = 0.0005
+WAIST_MINIMA_APART_M = 0.01
 
 
 class RegistrationError(GeometryError):
@@ -594,11 +599,22 @@ def _natural_waist(ys: np.ndarray, girth_m: np.ndarray, band: tuple[float, float
     rise = WAIST_MIN_RISE_M
     if i == 0 or i == len(g) - 1 or g[:i].max() - g[i] < rise or g[i + 1:].max() - g[i] < rise:
         return 0.5 * (band[0] + band[1]), "midpoint of the waist band (no narrowing)"
+    rule = "narrowest torso girth in the waist band"
+    # another minimum (the lowest within ±1 cm) as narrow as this one, within the girth noise: no unique
+    # narrowing, so (as the fallback does) the nearer the band's middle; the lower would be a coin toss
+    sep = int(round(WAIST_MINIMA_APART_M / dy))
+    minima = [k for k in range(1, len(g) - 1) if g[k] <= g[i] + WAIST_TIE_M and g[k] == g[max(k - sep, 0):k + sep + 1].min()]
+    if len(minima) > 1:
+        mid = 0.5 * (band[0] + band[1])
+        i = min(minima, key=lambda k: abs(ys[k] - mid))
+        others = ", ".join(f"{(ys[k] - ys[i]) * 1000:+.0f} mm" for k in minima if k != i)
+        rule += (f"; as narrow within {WAIST_TIE_M * 1000:.1f} mm of girth at {others} from it: "
+                 "of those, the nearest the band's middle")
     w = int(round(0.008 / dy))
     sl = slice(max(i - w, 0), min(i + w + 1, len(g)))
     a, b, _ = np.polyfit(ys[sl] - ys[i], girth_m[sl], 2)
     y = ys[i] + (float(np.clip(-b / (2 * a), -w * dy, w * dy)) if a > 0 else 0.0)
-    return float(y), "narrowest torso girth in the waist band"
+    return float(y), rule
 
 
 def _girths(s: Slicer, lm: dict) -> tuple[dict, dict]:

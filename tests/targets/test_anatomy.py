@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from optimizer_service.anatomy import (RegistrationError, Slicer, cut_roi, hull_perimeter, radial_map, radial_points,
-                                       register_body, torso_loop)
+from optimizer_service.anatomy import (RegistrationError, Slicer, _natural_waist, cut_roi, hull_perimeter, radial_map,
+                                       radial_points, register_body, torso_loop)
 from optimizer_service.objective import Target
 from shared.geometry import Mesh, bodies_dir, load_mesh, make_transform, pose_delta, rotation_about
 
@@ -120,3 +120,18 @@ def test_a_hole_over_the_waist_does_not_move_the_origin(full_body):
     reg = register_body(_side_hole(full_body("dev_05"), 0.0, 0.035))
     angle_deg, origin_mm = pose_delta(reg.transform)
     assert angle_deg < 1.0 and origin_mm < 2.5, (angle_deg, origin_mm)
+
+
+def test_two_minima_as_narrow_within_the_noise_take_the_one_nearer_the_band_middle():
+    ys = np.arange(-0.06, 0.0601, 0.001)
+    band = (-0.05, 0.07)  # middle +10 mm
+
+    def two_minima(depth_left_m):  # minima at -20 and +25 mm, 1.5 mm of girth between them
+        return 0.8 + 1.5e-3 * np.minimum(((ys + 0.02) / 0.02) ** 2 - depth_left_m / 1.5e-3, ((ys - 0.025) / 0.02) ** 2)
+
+    y, rule = _natural_waist(ys, two_minima(0.2e-3), band)  # the left one 0.2 mm narrower: a tie
+    assert y == pytest.approx(0.025, abs=0.002) and "nearest the band's middle" in rule and "-45 mm" in rule
+    y, rule = _natural_waist(ys, two_minima(1.0e-3), band)  # 1 mm narrower: the narrowest
+    assert y == pytest.approx(-0.02, abs=0.002) and rule == "narrowest torso girth in the waist band"
+    y, rule = _natural_waist(ys, 0.9 - 0.01 * ys, band)  # no narrowing: the middle
+    assert y == pytest.approx(0.01) and rule.startswith("midpoint")
