@@ -5,8 +5,8 @@ scanner and the optimizer as separate supervised processes talking over Zenoh (`
 launcher), submits a bundled target body, shows each actuation as it happens with the time spent and
 an estimate of what is left, and ends with the error in the target's given frame at zero pressure
 and at the end, beside the error under the estimated pose. Only the skin's settling lag runs faster
-than real time (say so on screen); the pneumatics, the PID loop, the scanner and every message are as
-on a real rig. Ctrl-C cancels the job and shuts every process down.
+than real time (the demo says so); the pneumatics, the PID loop, the scanner and every message are as
+on a real rig. Ctrl-C cancels the job (the rig is vented), shuts every process down and exits 130.
 """
 
 from __future__ import annotations
@@ -49,7 +49,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-mode", choices=["free", "bounded", "fixed"], default=DEMO_POSE,
                    help="target pose: fixed shows what the chambers do in the target's own frame")
     p.add_argument("--max-actuations", type=count(2, 1000), default=DEMO_ACTUATIONS,
-                   help="actuations of the rig at most: the demo's length (about 6-10 s each on 2 cores)")
+                   help="actuations of the rig at most (the model solver usually stops after 1-3)")
     p.add_argument("--max-steps", type=count(1, 1000), default=3, help="descent steps at most")
     p.add_argument("--time-scale", type=number(0.0, 100.0, above=True), default=8.0,
                    help="how much faster than real time the skin settles")
@@ -224,7 +224,8 @@ def main(argv: list[str] | None = None) -> int:
     console.print(f"[yellow]simulation: the skin settles {args.time_scale:g}x faster than real time; pneumatics, "
                   "PID loop, scanner and Zenoh traffic run at real speed[/]")
     console.print(f"service logs: {log_path}")
-    stack = Stack(rig, rig_path=args.rig, endpoint=args.endpoint, services=specs, out=log)
+    # a service finishing its shutdown under load takes more than the launcher's default 5 s before SIGKILL
+    stack = Stack(rig, rig_path=args.rig, endpoint=args.endpoint, services=specs, out=log, grace_s=20.0)
 
     def on_signal(*_):
         raise KeyboardInterrupt
