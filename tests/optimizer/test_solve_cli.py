@@ -1,4 +1,4 @@
-"""``mannequin solve`` as a user runs it: a real subprocess, the report it writes, its errors."""
+"""``mannequin solve`` as a user runs it: a real subprocess (its errors in-process), the report it writes."""
 
 from __future__ import annotations
 
@@ -34,19 +34,31 @@ def test_solve_writes_result_json_and_figures(tmp_path):
     assert np.all(np.array([h["a_kpa"] for h in data["history"]]) <= 10.0 + 1e-12)
 
 
-def test_solve_rejects_bad_input_with_one_clear_error(tmp_path):
-    p = _solve("no_such_body", "--out", str(tmp_path / "x"))
-    assert p.returncode == 2 and "no bundled body" in p.stderr and "dev_01" in p.stderr
-    p = _solve("dev_01", "--initial", "1,2,3", "--out", str(tmp_path / "x"))
-    assert p.returncode == 2 and "4 chambers" in p.stderr
-    p = _solve("dev_01", "--initial", "0,0,0,99", "--out", str(tmp_path / "x"))
-    assert p.returncode == 2 and "belly" in p.stderr and "outside its limits" in p.stderr
-    p = _solve("dev_01", "--plant", "nowhere:Plant", "--out", str(tmp_path / "x"))
-    assert p.returncode == 2 and "cannot import" in p.stderr
+def test_solve_rejects_bad_input_with_one_clear_error(tmp_path, capsys):
+    """In-process (``shared.cli.main``, as the console script calls it): five interpreters would take longer."""
+    from shared.cli import main
+
+    def solve(*args):
+        try:
+            code = main(["solve", *args, "--out", str(tmp_path / "x")])
+        except SystemExit as exc:  # argparse's parser.error
+            code = exc.code
+        err = capsys.readouterr().err
+        assert "Traceback" not in err, err
+        return code, err
+
+    code, err = solve("no_such_body")
+    assert code == 2 and "no bundled body" in err and "dev_01" in err
+    code, err = solve("dev_01", "--initial", "1,2,3")
+    assert code == 2 and "4 chambers" in err
+    code, err = solve("dev_01", "--initial", "0,0,0,99")
+    assert code == 2 and "belly" in err and "outside its limits" in err
+    code, err = solve("dev_01", "--plant", "nowhere:Plant")
+    assert code == 2 and "cannot import" in err
     bad = tmp_path / "bad.ply"
     bad.write_text("not a mesh")
-    p = _solve(str(bad), "--out", str(tmp_path / "x"))
-    assert p.returncode == 2 and "bad.ply" in p.stderr
+    code, err = solve(str(bad))
+    assert code == 2 and "bad.ply" in err
     assert not (tmp_path / "x").exists()
 
 
