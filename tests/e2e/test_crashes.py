@@ -120,3 +120,6 @@ def test_a_fault_mid_job_ends_it_with_the_rig_vented_within_a_bound(stack, clien
         sub.undeclare()
     assert max(state.measured_kpa) <= rig.jobs.rest_tol_kpa, state.measured_kpa
     assert RunFolder(res.run_dir).result()["rest"] == res.rest
+    # the finished job's state is released (service.release_job), its status is still answered
+    st = wait_until(lambda: ask(client, keys, msg.JobStatusQuery(job_id=job_id)).job, 10, "the job's status")
+    assert st.state == "failed" and st.actuations == res.actuations and st.steps == res.steps, st
