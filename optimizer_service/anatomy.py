@@ -14,7 +14,7 @@ import numpy as np
 from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
-from scipy.spatial import ConvexHull, cKDTree
+from scipy.spatial import ConvexHull
 
 from shared.errors import GeometryError
 from shared.geometry import Mesh, make_transform, transform_points
@@ -473,7 +473,7 @@ def _scan(s: Slicer, ys: np.ndarray, *, partial: float | None = PARTIAL_AREA, **
 
 def _landmarks(s: Slicer, cues: dict) -> tuple[dict, float, str, np.ndarray]:
     """(landmark heights, natural-waist height, rule, torso area centroid (x, z) there), provisional frame."""
-    vp, t = s.v, s.t
+    vp = s.v
     lo, hi = float(vp[:, 1].min()), float(vp[:, 1].max())
     h = hi - lo
     # underarm: going down from the neck, the torso section narrows abruptly where the arms separate
