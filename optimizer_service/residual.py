@@ -356,10 +356,20 @@ class ResidualSolver(Solver):
         step, pred = bounded_gn_step(jac, r, lo, hi, col, mu=1e-4)
         return step[: self.k], step[self.k:], pred
 
+    # Steps in a row that may together gain less than the noise floor before the solver stops: its
+    # predictions are then not borne out by the rig (a model that is wrong there, or a rig that is stuck).
+    STALL_STEPS = 3
+
     def _should_stop(self, pred: float, ev: Evaluation, da: np.ndarray) -> str:
         floor = noise_floor_mm2(ev, self.noise_mm)
         if pred <= floor:
             return f"predicted gain {pred:.3g} mm² below the noise floor {floor:.3g} mm²"
+        n = self.STALL_STEPS
+        if len(self.predicted) >= n:
+            gained = self.predicted[-n]["base_D_before_mm2"] - ev.D
+            if gained <= floor:
+                return (f"the last {n} steps gained {gained:.3g} mm² together, not above the noise floor "
+                        f"{floor:.3g} mm² (predicted {sum(p['predicted_gain_mm2'] for p in self.predicted[-n:]):.3g})")
         if float(np.max(np.abs(da))) < 1e-3:
             return "the step moves no chamber by 0.001 kPa"
         return ""
@@ -367,7 +377,7 @@ class ResidualSolver(Solver):
     def _note_prediction(self, rec: Record, pred: float, d_before: float) -> None:
         rec = next((h for h in reversed(self.history) if h.actuation == rec.actuation), rec)  # as re-read at its pose
         self.predicted.append({"actuation": rec.actuation, "predicted_gain_mm2": float(pred),
-                               "measured_gain_mm2": float(d_before - rec.D),
+                               "measured_gain_mm2": float(d_before - rec.D), "base_D_before_mm2": float(d_before),
                                "noise_floor_mm2": float(noise_floor_mm2(self.base_eval, self.noise_mm))})
 
     def _take(self, rec: Record, pred: float):

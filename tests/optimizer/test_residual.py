@@ -166,6 +166,24 @@ def test_model_on_a_plant_that_is_its_model_finishes_in_two_actuations(rigs):
     assert np.abs(out.result.a_opt_kpa - A_TRUE).max() < 0.15
 
 
+def test_steps_that_together_gain_less_than_the_noise_floor_stop_the_solver(rigs):
+    """Predictions the rig does not bear out: a model that keeps predicting gains above the noise floor
+    while three measured steps together gain less (seen on dev_06 with a calibrated model: 20 actuations
+    within 0.08 mm of the first) must not use up the budget."""
+    from types import SimpleNamespace
+
+    model, _, target, _ = rigs
+    solver, _ = setup_solver(model, target, solver="model")
+    solver.noise_mm = 0.1
+    ev = SimpleNamespace(D=100.0, r=np.ones(60))  # floor 2·√2·0.1·√30 = 1.55 mm²
+    solver.predicted = [{"base_D_before_mm2": d, "predicted_gain_mm2": 5.0} for d in (101.0, 100.5, 100.2)]
+    assert "last 3 steps gained 1 mm²" in solver._should_stop(10.0, ev, np.ones(4))
+    solver.predicted[0]["base_D_before_mm2"] = 102.0  # 2 mm² in three steps: above the floor, go on
+    assert solver._should_stop(10.0, ev, np.ones(4)) == ""
+    solver.predicted = solver.predicted[1:]  # two steps are not yet a stall
+    assert solver._should_stop(10.0, ev, np.ones(4)) == ""
+
+
 @pytest.mark.parametrize("name", ["lm", "model"])
 def test_replay_reproduces_the_solver_state_exactly(rigs, name):
     model, plant_rig, target, _ = rigs
