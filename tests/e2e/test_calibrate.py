@@ -54,8 +54,7 @@ class PlantStack(LocalStack):
 @pytest.fixture(scope="module")
 def make_stack():
     def make(folder, endpoint):
-        plant = write_test_rig(folder).read_text().replace("[simulation]\n", "[simulation]\nnodes = 600\n", 1)
-        (folder / "rig.toml").write_text(plant)  # a coarser sim: its equilibrium keeps up with the scans under load
+        write_test_rig(folder, nodes=600)  # a coarser sim: its equilibrium keeps up with the scans under load
         return PlantStack(folder / "rig.toml", write_model(folder / "rig.toml", "model.toml"), endpoint, folder)
 
     return make
