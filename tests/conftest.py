@@ -32,7 +32,7 @@ XDIST_GROUPS = {
 # Work that takes longest starts first (with --no-loadscope-reorder xdist hands out work in collection
 # order as workers free up), so that no worker is left with a long group at the end. Measured on 2 cores
 # (sequential, load 10-18): each e2e module 5-7 min, the fresh-clone set-up 4 min, the namespaces 2 min.
-LONGEST_FIRST = ("e2e", "e2e_crashes", "tests/test_setup.py", "netns")
+LONGEST_FIRST = ("e2e_crashes", "e2e", "tests/test_setup.py", "e2e_calibrate", "netns")
 QUICK_AFTER_LONG = 4
 # Tests whose pass depends on a loop keeping real time (the bridge's PID against the emulator's
 # pneumatics, a stream's rate) go last, when the stacks and the builds of the start are done; the cause
