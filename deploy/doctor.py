@@ -223,19 +223,16 @@ def _bridge_status(session, keys, timeout_s):
     can come back empty at once (no route yet), which must not be taken for an absent bridge.
     """
     from shared import messages as m
-    from shared.session import services_present
+    from shared.session import ServiceAbsent, query_until_routed, services_present
 
-    if "bridge" not in services_present(session, keys, 1.0):
+    try:
+        reply = query_until_routed(session, keys.bridge_status, timeout_s=timeout_s,
+                                   present=lambda: "bridge" in services_present(session, keys, 1.0))
+    except ServiceAbsent:
         return None
-    deadline = time.monotonic() + timeout_s
-    while True:
-        left = deadline - time.monotonic()
-        for reply in session.get(keys.bridge_status, timeout=max(min(left, 2.0), 0.1)):
-            if reply.ok is not None:
-                return m.decode(reply.ok.payload.to_bytes(), m.ServiceStatus)
-        if time.monotonic() >= deadline:
-            return False
-        time.sleep(0.1)
+    if reply is None or reply.ok is None:
+        return False
+    return m.decode(reply.ok.payload.to_bytes(), m.ServiceStatus)
 
 
 def _device_via_bridge(rig, session, keys, timeout_s) -> tuple[Check, DeviceReading] | None:

@@ -13,7 +13,7 @@ from shared.config import load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import (DEFAULT_ROUTER_ENDPOINT, ServiceSession, add_zenoh_arguments, open_session,
-                            router_config, services_present, zenoh_config_from_args)
+                            query_until_routed, router_config, services_present, zenoh_config_from_args)
 
 KNOWN_SERVICES = ("sim", "bridge", "scanner", "optimizer")
 
@@ -92,13 +92,12 @@ def service_health(session, keys: Keys, names: list[str], timeout_s: float) -> d
         attr = STATUS_KEYS.get(name)
         if attr is None:
             continue
-        replies = list(session.get(getattr(keys, attr), timeout=timeout_s))
-        ok = [r.ok for r in replies if r.ok is not None]
-        if not ok:
+        reply = query_until_routed(session, getattr(keys, attr), timeout_s=timeout_s)  # a new session's route race
+        if reply is None or reply.ok is None:
             out[name] = "present, but its status query got no answer"
             continue
         try:
-            out[name] = health_line(name, msg.decode(ok[0].payload.to_bytes(), msg.ServiceStatus).info)
+            out[name] = health_line(name, msg.decode(reply.ok.payload.to_bytes(), msg.ServiceStatus).info)
         except PayloadError as exc:
             out[name] = f"bad status reply: {exc}"
     return out

@@ -12,7 +12,7 @@ import zenoh
 from shared.config import load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
-from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
+from shared.session import ServiceSession, add_zenoh_arguments, query_until_routed, zenoh_config_from_args
 from shared.lifecycle import stop_on_signals, wait_until_stopped
 
 from .safety import VENT_TOL_KPA
@@ -82,28 +82,31 @@ def _vent_query(session, keys: Keys, req, deadline: float):
     """Send the vent until the bridge answers (a just-opened session may not have its routes yet)."""
     from shared import messages as m
 
-    while True:
-        left = deadline - time.monotonic()
-        for r in session.get(keys.bridge_vent, payload=m.encode(req), timeout=max(min(left, 5.0), 0.1)):
-            if r.ok is None:
-                raise MannequinError(f"the bridge answered with an error: {r.err.payload.to_bytes().decode(errors='replace')}")
-            return m.decode(r.ok.payload.to_bytes(), m.SetpointReply)
-        if time.monotonic() >= deadline:
-            return None
-        time.sleep(0.2)
+    r = query_until_routed(session, keys.bridge_vent, m.encode(req), timeout_s=deadline - time.monotonic(),
+                           retry_s=0.2, query_timeout_s=5.0)
+    if r is None:
+        return None
+    if r.ok is None:
+        raise MannequinError(f"the bridge answered with an error: {r.err.payload.to_bytes().decode(errors='replace')}")
+    return m.decode(r.ok.payload.to_bytes(), m.SetpointReply)
 
 
 def _cancel_running_job(session, keys: Keys) -> str:
     from shared import messages as m
+    from shared.session import ServiceAbsent, services_present
 
-    for r in session.get(keys.optimizer_jobs, payload=m.encode(m.JobStatusQuery()), timeout=2.0):
-        if r.ok is None:
-            return ""
-        reply = m.decode(r.ok.payload.to_bytes(), m.JobReply)
-        if not (reply.ok and reply.job and reply.job.state in ("queued", "running", "paused")):
-            return ""
-        for c in session.get(keys.optimizer_jobs, payload=m.encode(m.JobCancel(job_id=reply.job.job_id)), timeout=5.0):
-            return f"cancelled job {reply.job.job_id}" if c.ok is not None else ""
+    try:
+        r = query_until_routed(session, keys.optimizer_jobs, m.encode(m.JobStatusQuery()), timeout_s=2.0,
+                               present=lambda: "optimizer" in services_present(session, keys, 1.0))
+    except ServiceAbsent:  # no optimizer: no job to cancel
+        return ""
+    if r is None or r.ok is None:
+        return ""
+    reply = m.decode(r.ok.payload.to_bytes(), m.JobReply)
+    if not (reply.ok and reply.job and reply.job.state in ("queued", "running", "paused")):
+        return ""
+    for c in session.get(keys.optimizer_jobs, payload=m.encode(m.JobCancel(job_id=reply.job.job_id)), timeout=5.0):
+        return f"cancelled job {reply.job.job_id}" if c.ok is not None else ""
     return ""
 
 

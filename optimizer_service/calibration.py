@@ -818,7 +818,8 @@ def rig_plant(rig: RigConfig, args, say: Callable[[str], None], should_stop: Cal
     from shared import messages as msg
     from shared.errors import PayloadError, ServiceUnavailable
     from shared.keys import Keys
-    from shared.session import ServiceSession, zenoh_config_from_args
+    from shared.session import (ServiceAbsent, ServiceSession, query_until_routed, services_present,
+                                zenoh_config_from_args)
 
     from .service_plant import ServicePlant, services_missing
 
@@ -829,16 +830,20 @@ def rig_plant(rig: RigConfig, args, say: Callable[[str], None], should_stop: Cal
         if missing:
             raise ServiceUnavailable(f"rig {rig.name!r}: service(s) not present: {', '.join(missing)} "
                                      f"(is `mannequin up --rig ...` running, is --connect right?)")
-        for r in ss.session.get(keys.optimizer_status, timeout=2.0):
-            if r.ok is None:
-                continue
+        try:  # a new session's first query may find no route yet: asked again, not taken for "no job"
+            r = query_until_routed(ss.session, keys.optimizer_status, timeout_s=2.0,
+                                   present=lambda: "optimizer" in services_present(ss.session, keys, 1.0))
+        except ServiceAbsent:  # no optimizer: no job to collide with
+            r = None
+        job = {}
+        if r is not None and r.ok is not None:
             try:
                 job = msg.decode(r.ok.payload.to_bytes(), msg.ServiceStatus).info.get("job") or {}
             except PayloadError:
-                continue
-            if job.get("state") in ("queued", "running", "paused"):
-                raise ServiceUnavailable(f"the optimizer is running job {job.get('job_id')} on rig {rig.name!r}: "
-                                         "calibrate once it has ended (or cancel it)")
+                pass
+        if job.get("state") in ("queued", "running", "paused"):
+            raise ServiceUnavailable(f"the optimizer is running job {job.get('job_id')} on rig {rig.name!r}: "
+                                     "calibrate once it has ended (or cancel it)")
         plant = ServicePlant(rig, ss.session, on_wait=lambda why: say(why or "resumed"), should_stop=should_stop)
     except BaseException:
         ss.close()

@@ -26,7 +26,8 @@ from shared.errors import MannequinError, PayloadError, ServiceUnavailable
 from shared.keys import Keys
 from shared.cliargs import pressures
 from shared.registry import SOLVERS
-from shared.session import ServiceSession, add_zenoh_arguments, services_present, zenoh_config_from_args
+from shared.session import (ServiceAbsent, ServiceSession, add_zenoh_arguments, query_until_routed,
+                            services_present, zenoh_config_from_args)
 
 FIRST_CONTACT_S = 5.0  # an absent optimizer is reported this soon
 
@@ -56,30 +57,24 @@ def request(session: zenoh.Session, keys: Keys, req, timeout_s: float = 30.0) ->
     A query sent before the routes to a just-started optimizer are known comes back empty at once:
     it is sent again until ``timeout_s`` has passed.
     """
-    start = time.monotonic()
-    deadline = start + timeout_s
-    present_checked = False
-    while True:
-        left = deadline - time.monotonic()
-        # a matched queryable has the whole time to answer (a big target under load takes seconds);
-        # no reply at all means no route yet: only then is the request sent again
-        for r in session.get(keys.optimizer_jobs, payload=msg.encode(req), timeout=max(min(left, 30.0), 0.1),
-                             congestion_control=zenoh.CongestionControl.BLOCK):
-            if r.ok is None:
-                why = r.err.payload.to_bytes().decode(errors="replace")
-                if why.strip().lower() == "timeout":
-                    raise ServiceUnavailable(f"the optimizer did not answer within {min(timeout_s, 30.0):g} s")
-                raise MannequinError(f"optimizer error: {why}")
-            return msg.decode(r.ok.payload.to_bytes(), msg.JobReply)
-        if not present_checked and time.monotonic() - start >= min(FIRST_CONTACT_S - 1.0, timeout_s):
-            present_checked = True  # no answer yet: is there an optimizer at all?
-            if "optimizer" not in services_present(session, keys, 1.0):
-                raise ServiceUnavailable(f"no optimizer service on rig {keys.rig!r} (no health/optimizer token): "
-                                         "start the stack with `mannequin up`")
-        if time.monotonic() >= deadline:
-            raise ServiceUnavailable(f"the optimizer is present but did not answer on optimizer/jobs within "
-                                     f"{timeout_s:g} s")
-        time.sleep(0.2)
+    # a matched queryable has up to 30 s to answer (a big target under load takes seconds)
+    try:
+        r = query_until_routed(session, keys.optimizer_jobs, msg.encode(req), timeout_s=timeout_s, retry_s=0.2,
+                               query_timeout_s=30.0, congestion_control=zenoh.CongestionControl.BLOCK,
+                               present=lambda: "optimizer" in services_present(session, keys, 1.0),
+                               present_after_s=min(FIRST_CONTACT_S - 1.0, timeout_s))
+    except ServiceAbsent:
+        raise ServiceUnavailable(f"no optimizer service on rig {keys.rig!r} (no health/optimizer token): "
+                                 "start the stack with `mannequin up`") from None
+    if r is None:
+        raise ServiceUnavailable(f"the optimizer is present but did not answer on optimizer/jobs within "
+                                 f"{timeout_s:g} s")
+    if r.ok is None:
+        why = r.err.payload.to_bytes().decode(errors="replace")
+        if why.strip().lower() == "timeout":
+            raise ServiceUnavailable(f"the optimizer did not answer within {min(timeout_s, 30.0):g} s")
+        raise MannequinError(f"optimizer error: {why}")
+    return msg.decode(r.ok.payload.to_bytes(), msg.JobReply)
 
 
 def progress_row(p: msg.JobProgress) -> list[str]:

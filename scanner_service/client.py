@@ -9,7 +9,7 @@ import zenoh
 from shared import messages as msg
 from shared.errors import MannequinError, ServiceUnavailable
 from shared.keys import Keys
-from shared.session import services_present
+from shared.session import ServiceAbsent, query_until_routed, services_present
 
 # Extra time a querier waits beyond the capture's own timeout, for processing and transfer.
 REPLY_MARGIN_S = 10.0
@@ -45,31 +45,25 @@ def status(session: zenoh.Session, keys: Keys, timeout_s: float = 5.0) -> msg.Se
 def _ask(session, keys: Keys, key: str, payload: bytes | None, type_, timeout_s: float):
     """One reply of the scanner to a query on ``key``, within ``timeout_s``.
 
-    A session opened a moment ago (peer mode) may not know the scanner's queryable yet: Zenoh then ends
-    the query at once with no reply and nothing reached the scanner, so it is asked again until the time
-    is up. An absent scanner (no health token) is reported after FIRST_CONTACT_S, not at the end.
+    A session opened a moment ago (peer mode) may not know the scanner's queryable yet, so an unanswered
+    query is asked again (``query_until_routed``). An absent scanner (no health token) is reported after
+    FIRST_CONTACT_S, not at the end.
     """
-    start = time.monotonic()
-    deadline = start + timeout_s
-    presence_checked = False
-    while True:
-        left = deadline - time.monotonic()
-        for reply in session.get(key, payload=payload, timeout=max(left, 0.1),
-                                 congestion_control=zenoh.CongestionControl.BLOCK):
-            if reply.ok is not None:
-                return msg.decode(reply.ok.payload.to_bytes(), type_)
-            err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err is not None else "?"
-            if err.strip().lower() == "timeout":
-                raise ServiceUnavailable(f"{key}: the scanner received the query but gave no reply within "
-                                         f"{timeout_s:g} s")
-            raise ServiceUnavailable(f"{key}: error reply: {err}")
-        now = time.monotonic()
-        if not presence_checked and now - start >= min(FIRST_CONTACT_S - 1.0, timeout_s / 2):
-            presence_checked = True
-            if "scanner" not in services_present(session, keys, 1.0):
-                raise ServiceUnavailable(f"no scanner service on rig {keys.rig!r} (no health/scanner token): "
-                                         "start it (mannequin up, or mannequin scanner)")
-        if time.monotonic() >= deadline:
-            raise ServiceUnavailable(f"{key}: the scanner is present but no query sent within {timeout_s:g} s got "
-                                     "a reply (no route to its queryable yet, or its replies were lost)")
-        time.sleep(ROUTE_RETRY_S)
+    try:
+        reply = query_until_routed(session, key, payload, timeout_s=timeout_s, retry_s=ROUTE_RETRY_S,
+                                   congestion_control=zenoh.CongestionControl.BLOCK,
+                                   present=lambda: "scanner" in services_present(session, keys, 1.0),
+                                   present_after_s=min(FIRST_CONTACT_S - 1.0, timeout_s / 2))
+    except ServiceAbsent:
+        raise ServiceUnavailable(f"no scanner service on rig {keys.rig!r} (no health/scanner token): "
+                                 "start it (mannequin up, or mannequin scanner)") from None
+    if reply is None:
+        raise ServiceUnavailable(f"{key}: the scanner is present but no query sent within {timeout_s:g} s got "
+                                 "a reply (no route to its queryable yet, or its replies were lost)")
+    if reply.ok is not None:
+        return msg.decode(reply.ok.payload.to_bytes(), type_)
+    err = reply.err.payload.to_bytes().decode(errors="replace") if reply.err is not None else "?"
+    if err.strip().lower() == "timeout":
+        raise ServiceUnavailable(f"{key}: the scanner received the query but gave no reply within "
+                                 f"{timeout_s:g} s")
+    raise ServiceUnavailable(f"{key}: error reply: {err}")

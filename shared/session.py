@@ -12,12 +12,12 @@ import json
 import threading
 import time
 from pathlib import Path
-from typing import Iterable
+from typing import Callable, Iterable
 
 import zenoh
 
 from .config import RigConfig, ZenohConfig
-from .errors import ConfigError, MannequinError
+from .errors import ConfigError, MannequinError, ServiceUnavailable
 from .keys import Keys
 
 DEFAULT_ROUTER_ENDPOINT = "tcp/127.0.0.1:7447"
@@ -176,6 +176,41 @@ def services_present(session: zenoh.Session, keys: Keys, timeout_s: float = 1.0)
     finally:
         sub.undeclare()
     return sorted(names)
+
+
+class ServiceAbsent(ServiceUnavailable):
+    """``query_until_routed`` gave up early: its presence check found no service to answer."""
+
+
+def query_until_routed(session: zenoh.Session, key: str, payload: bytes | None = None, *, timeout_s: float,
+                       retry_s: float = 0.1, query_timeout_s: float | None = None,
+                       present: Callable[[], bool] | None = None, present_after_s: float = 0.0,
+                       congestion_control: zenoh.CongestionControl | None = None) -> zenoh.Reply | None:
+    """The first reply to a query on ``key`` (ok or error, Zenoh's ``Timeout`` included), or None when no
+    query got any reply within ``timeout_s``.
+
+    In peer mode a session opened a moment ago may not have its route to a queryable yet: Zenoh then ends
+    the query at once with no reply, and nothing reached the service. Such a query is sent again after
+    ``retry_s`` until the deadline; a query that got a reply is not repeated. Each query may wait up to
+    ``query_timeout_s`` (default: the time left), so a matched service has that long to answer.
+    ``present`` (e.g. a look for the service's liveliness token, ``services_present``) is asked once, when
+    no reply came within ``present_after_s``; False raises ServiceAbsent then, not at the deadline.
+    """
+    deadline = time.monotonic() + timeout_s
+    present_at = time.monotonic() + present_after_s
+    options = {} if congestion_control is None else {"congestion_control": congestion_control}
+    while True:
+        left = deadline - time.monotonic()
+        wait_s = left if query_timeout_s is None else min(left, query_timeout_s)
+        for reply in session.get(key, payload=payload, timeout=max(wait_s, 0.1), **options):
+            return reply
+        if present is not None and time.monotonic() >= present_at:
+            if not present():
+                raise ServiceAbsent(f"{key}: no service present to answer")
+            present = None
+        if time.monotonic() >= deadline:
+            return None
+        time.sleep(retry_s)
 
 
 # ----------------------------------------------------------------------------------------------------
