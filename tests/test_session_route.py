@@ -1,4 +1,5 @@
-"""query_until_routed against a real in-process Zenoh router and real peer sessions (the peer-mode route race)."""
+"""query_until_routed and its callers against a real in-process Zenoh router and real peer sessions (the
+peer-mode route race: a fresh session's first query may end at once, unanswered)."""
 
 import threading
 import time
@@ -116,3 +117,51 @@ def test_status_asks_a_present_service_again_while_the_route_is_missing(peers):
     server.declare_queryable(keys.sim_status, lambda q: q.reply(keys.sim_status, status))
     asking.join(20)
     assert result["h"] == {"sim": "true pressure [1.0, 2.0] kPa, 3 skin solves"}
+
+
+def test_a_job_request_sent_before_the_optimizer_is_reachable_gets_its_reply(peers):
+    """``mannequin run``'s request: the first query finds no optimizer queryable, a later one does."""
+    from optimizer_service.client import request
+    from shared import messages as msg
+    from shared.keys import Keys
+
+    keys = Keys("routejobs")
+    server, querier = peers(), Counting(peers())
+    seen = []
+
+    def answer(q):
+        seen.append(msg.decode(q.payload.to_bytes(), msg.JobStatusQuery))
+        q.reply(keys.optimizer_jobs, msg.encode(msg.JobReply(ok=True, reason="no job yet")))
+
+    result = {}
+    asking = threading.Thread(target=lambda: result.update(r=request(querier, keys, msg.JobStatusQuery(), 20)))
+    asking.start()
+    assert querier.asked[2].wait(10), "the first job request did not come back empty"
+    server.declare_queryable(keys.optimizer_jobs, answer)
+    asking.join(20)
+    assert result["r"].ok and result["r"].reason == "no job yet" and len(seen) == 1
+
+
+def test_calibrate_over_zenoh_refuses_while_the_optimizer_runs_a_job(router_endpoint, peers):
+    """The running-job check of ``mannequin calibrate`` (Zenoh path) asks the optimizer's status through the
+    helper; a present optimizer running a job is refused before anything is actuated."""
+    import argparse
+
+    from optimizer_service.calibration import rig_plant
+    from shared import messages as msg
+    from shared.config import load_rig
+    from shared.errors import ServiceUnavailable
+    from shared.keys import Keys
+    from shared.units import now_ns
+
+    rig = load_rig(None)
+    keys = Keys(rig.name)
+    server = peers()
+    tokens = [server.liveliness().declare_token(keys.health(name)) for name in ("bridge", "scanner", "optimizer")]
+    status = msg.encode(msg.ServiceStatus(service="optimizer", rig=rig.name, stamp_ns=now_ns(),
+                                          info={"job": {"job_id": "j7", "state": "running"}}))
+    server.declare_queryable(keys.optimizer_status, lambda q: q.reply(keys.optimizer_status, status))
+    args = argparse.Namespace(zenoh_config=None, connect=[router_endpoint], listen=None, mode=None)
+    with pytest.raises(ServiceUnavailable, match="running job j7"):
+        rig_plant(rig, args, lambda s: None, lambda: False)
+    assert len(tokens) == 3  # held until here (a dropped token is undeclared)
