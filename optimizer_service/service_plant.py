@@ -58,6 +58,7 @@ class ServicePlant(Plant):
         self.sampler = sampler or Sampler(rig.roi)
         self._regions: np.ndarray | None = None  # (n samples, k) membership, for the shape-settled test
         self._state: msg.BridgeState | None = None
+        self._fault_seen: msg.BridgeState | None = None  # the first faulted state since the last command
         self._state_cond = threading.Condition()
         self.bad_states = 0  # bridge/state payloads that did not decode (skipped, counted)
         # bridge/state arrives at the control rate: the callback only decodes and stores (no Zenoh calls)
@@ -78,6 +79,8 @@ class ServicePlant(Plant):
             return
         with self._state_cond:
             self._state = state
+            if state.mode in ("fault", "estop") and self._fault_seen is None:
+                self._fault_seen = state  # kept until the actuation asks: a fault that clears still counts
             self._state_cond.notify_all()
 
     def _on_bridge_token(self, sample) -> None:
@@ -145,6 +148,7 @@ class ServicePlant(Plant):
                     self._recommand(a_kpa, changes)
                 else:
                     self.command(a_kpa)
+                self._take_fault()  # from the accepted command on, a fault spoils this actuation's scan
                 t_cmd = now_ns()
                 state = self._wait_state(
                     lambda s: s.stamp_ns >= t_cmd and s.settled and np.allclose(s.setpoint_kpa, a_kpa, atol=1e-6),
@@ -152,6 +156,10 @@ class ServicePlant(Plant):
                 frame = self._settled_scan(state.stamp_ns)
                 if self.bridge_changes != changes:
                     raise _BridgeChanged()
+                fault = self._take_fault()
+                if fault is not None:  # the bridge faulted after it settled, while the scan was taken
+                    raise RigFault(f"bridge went into {fault.mode} during the scan at {np.round(a_kpa, 3).tolist()} kPa "
+                                   f"({', '.join(fault.faults) or 'no fault named'}); the scan does not count")
             except _BridgeChanged:
                 recovering = True
                 self.on_wait(f"the bridge went away or restarted during the actuation at "
@@ -170,6 +178,12 @@ class ServicePlant(Plant):
             return Measurement(points_m=np.asarray(frame.points_np(), np.float64),
                                normals=None if frame.normals is None else np.asarray(frame.normals_np(), np.float64),
                                pressure_kpa=measured, setpoint_kpa=a_kpa.copy())
+
+    def _take_fault(self) -> msg.BridgeState | None:
+        """The first faulted bridge state seen since the last call (None if none), and forget it."""
+        with self._state_cond:
+            fault, self._fault_seen = self._fault_seen, None
+        return fault
 
     def _recommand(self, a_kpa: np.ndarray, changes: int) -> None:
         """After a bridge change: say where the rig is, then command ``a_kpa`` again, retrying while the new
