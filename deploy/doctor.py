@@ -313,7 +313,10 @@ def _device_direct(rig, timeout_s) -> tuple[Check, DeviceReading]:
     if fw is not None and window and mode == "inactive":
         kpa = np.mean([s.measured_kpa for s in window], axis=0)
         reading = DeviceReading(kpa, _counts(rig, kpa), np.zeros(rig.k), mode, [])
-    return _device_check(rig, fw, mode, status["faults"], "a handshake of our own",
+    faults = dict(status["faults"])
+    if status["link"].get("last_error"):  # the link_lost fault may carry the text of its first tick, before the
+        faults["link_error"] = status["link"]["last_error"]  # port was tried ("not open"): the open's own error
+    return _device_check(rig, fw, mode, faults, "a handshake of our own",
                          status["link"].get("board_address")), reading
 
 

@@ -13,7 +13,7 @@ from shared import messages as msg
 from shared.config import ZenohConfig, load_rig
 from shared.geometry import bodies_dir, load_mesh, save_point_cloud
 from shared.keys import Keys
-from shared.session import make_zenoh_config
+from shared.session import make_zenoh_config, query_until_routed
 from simulation.virtual_scanner import VirtualScanner
 from tests.scanner.helpers import write_rig
 
@@ -50,6 +50,11 @@ def test_far_future_and_long_captures_are_refused_and_the_optimizer_keeps_a_slot
     keys = Keys(RIG)
     with zenoh.open(make_zenoh_config(ZenohConfig(connect=[router]))) as s:
         now = time.time_ns()
+        # a fresh peer session's first queries may find no route yet and end unanswered (docs/pitfalls.md):
+        # one refused request first, so that every query below reaches the scanner
+        first = query_until_routed(s, keys.scanner_capture, msgspec.msgpack.encode({"after_ns": now, "timeout_s": 600.0}),
+                                   timeout_s=20)
+        assert first is not None and first.ok is not None, first
         # the probe's attack: eight captures "after the end of time" are refused at once, not parked
         attack = [_ask(s, keys, msg.CaptureRequest(after_ns=2**63 - 1, timeout_s=15.0), 20) for _ in range(8)]
         for pending in attack:
