@@ -18,6 +18,7 @@ from tests.support import Proc, free_tcp_port, mannequin
 XDIST_GROUPS = {
     "tests/e2e/test_end_to_end.py": "e2e",  # one stack of four services per module, its jobs in sequence
     "tests/e2e/test_crashes.py": "e2e_crashes",
+    "tests/e2e/test_resume.py": "e2e_resume",
     "tests/e2e/test_calibrate.py": "e2e_calibrate",  # its stack; the later tests read the first one's calibration
     "tests/deploy/test_netns.py": "netns",  # one set of network namespaces and veth pairs
     "tests/firmware/test_c_core.py": "firmware",  # one sanitised host build per worker
@@ -31,8 +32,8 @@ XDIST_GROUPS = {
 
 # Work that takes longest starts first (with --no-loadscope-reorder xdist hands out work in collection
 # order as workers free up), so that no worker is left with a long group at the end. Measured on 2 cores
-# (sequential, load 10-18): each e2e module 5-7 min, the fresh-clone set-up 4 min, the namespaces 2 min.
-LONGEST_FIRST = ("e2e_crashes", "e2e", "tests/test_setup.py", "e2e_calibrate", "netns")
+# (a fresh-clone run, 4 workers, idle): each e2e module 2.5-4 min, the set-up 2.7 min, the namespaces 2 min.
+LONGEST_FIRST = ("e2e_resume", "e2e_calibrate", "tests/test_setup.py", "e2e", "netns", "e2e_crashes")
 QUICK_AFTER_LONG = 4
 # Tests whose pass depends on a loop keeping real time (the bridge's PID against the emulator's
 # pneumatics, a stream's rate) go last, when the stacks and the builds of the start are done; the cause
@@ -54,9 +55,12 @@ def _rank(item: pytest.Item) -> int:
 
 def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     for item in items:
-        # the real-time tests share one worker: run side by side on 2 cores their loops starved each other
-        # (the C-firmware closed loop timed out waiting to settle in two parallel runs)
-        group = "realtime" if _module(item) in REAL_TIME_LAST else XDIST_GROUPS.get(_module(item))
+        # the bridge's real-time tests share one worker: run side by side on 2 cores their loops starved each
+        # other (the C-firmware closed loop timed out waiting to settle in two parallel runs); the scanner's
+        # stream rates, a process of their own, take a second worker beside them at the end
+        group = XDIST_GROUPS.get(_module(item))
+        if _module(item) in REAL_TIME_LAST:
+            group = "realtime_streams" if _module(item).startswith("tests/scanner/") else "realtime"
         if group:
             item.add_marker(pytest.mark.xdist_group(group))
     if os.environ.get("PYTEST_XDIST_WORKER"):  # every worker collects, and must sort alike

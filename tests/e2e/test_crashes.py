@@ -1,6 +1,6 @@
 """Crashes and faults mid-job on the whole system over Zenoh (separate processes on localhost): a kill -9
-of the optimizer then a resume (the paper's hybrid and the residual solvers), a kill -9 of the bridge, a
-silent microcontroller. The stack and the helpers are those of test_end_to_end.py (tests/e2e/conftest.py).
+of the bridge, a silent microcontroller (the optimizer's kill -9 and resume: test_resume.py). The stack and
+the helpers are those of test_end_to_end.py (tests/e2e/conftest.py).
 """
 
 from __future__ import annotations
@@ -17,53 +17,6 @@ from tests.e2e.stack import OPEN, ask, submit
 from tests.support import wait_until
 
 pytestmark = pytest.mark.slow
-
-
-def test_kill_9_mid_job_then_resume_repeats_no_finished_actuation(stack, client, keys, progress):
-    reply = submit(client, keys, max_steps=1, initial_kpa=OPEN)
-    assert reply.ok, reply.reason
-    job_id = reply.job.job_id
-    wait_until(lambda: progress.actuations(job_id) >= 3, 200, "three actuations")
-    stack.kill("optimizer")
-    run = RunFolder(reply.job.run_dir)
-    logged = len(run.actuations())
-    assert logged >= 3 and run.result() is None  # a complete record up to the last actuation
-
-    stack.start("optimizer")
-    resumed = ask(client, keys, msg.JobResume(run_dir=str(run.path)))
-    assert resumed.ok, resumed.reason
-    res = wait_until(lambda: progress.result(job_id), 300, "the resumed job's result")
-    assert res.state == "done", res.reason
-    done = RunFolder(run.path)
-    lines = done.actuations()  # numbered 1..n without gaps or repeats (the reader checks)
-    assert len(lines) == res.actuations and res.actuations > logged
-    assert done.result()["replayed_actuations"] == logged
-    # the actuations after the crash were new ones: progress after the restart starts at logged + 1
-    after = [p.actuation for p in progress.of(job_id) if isinstance(p, msg.JobProgress)][-(res.actuations - logged):]
-    assert after == list(range(logged + 1, res.actuations + 1))
-
-
-@pytest.mark.parametrize("solver", ["model", "lm"])
-def test_kill_9_then_resume_replays_the_residual_solvers_exactly(stack, client, keys, progress, solver):
-    """The new solvers keep ask/tell: a resumed job replays its log (the model from the saved rig) and
-    carries on without repeating an actuation."""
-    reply = submit(client, keys, solver=solver, initial_kpa=OPEN, options={"max_actuations": 8})
-    assert reply.ok, reply.reason
-    job_id = reply.job.job_id
-    wait_until(lambda: progress.actuations(job_id) >= 1, 300, "the first actuation")
-    stack.kill("optimizer")
-    run = RunFolder(reply.job.run_dir)
-    logged = len(run.actuations())
-    assert logged >= 1 and run.result() is None
-    stack.start("optimizer")
-    resumed = ask(client, keys, msg.JobResume(run_dir=str(run.path)))
-    assert resumed.ok, resumed.reason
-    res = wait_until(lambda: progress.result(job_id), 400, "the resumed job's result")
-    assert res.state == "done", res.reason
-    assert res.solver == solver
-    done = RunFolder(run.path)
-    assert len(done.actuations()) == res.actuations >= logged
-    assert done.result()["replayed_actuations"] == logged
 
 
 def test_bridge_kill_9_mid_job_pauses_reapplies_the_actuation_and_continues(stack, client, keys, progress):
