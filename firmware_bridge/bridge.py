@@ -16,7 +16,8 @@ from typing import Callable
 import numpy as np
 
 from shared.config import RigConfig
-from shared.messages import PRESSURE_WIRE_MAX_KPA, PRESSURE_WIRE_MIN_KPA, BridgeState, Event, bounded_name, bounded_text
+from shared.messages import (PRESSURE_WIRE_MAX_KPA, PRESSURE_WIRE_MIN_KPA, REFUSED_WHILE_VENTING, BridgeState, Event,
+                             bounded_name, bounded_text)
 
 from . import protocol as p
 from .control import Calibration, PidBank, SettledDetector
@@ -95,8 +96,8 @@ class Bridge:
         with self._lock:
             ok, reason = self.supervisor.check_setpoint(pressure_kpa)
             if ok and self._vent is not None:
-                ok, reason = False, (f"the bridge is venting (asked by {self._vent.source or 'unknown'}): no setpoint "
-                                     "is applied until every chamber is at atmosphere")
+                ok, reason = False, (f"{REFUSED_WHILE_VENTING} (asked by {self._vent.source or 'unknown'}): no "
+                                     "setpoint is applied until every chamber is at atmosphere")
             if ok:
                 self._pending_setpoint = np.asarray(pressure_kpa, dtype=np.float64).copy()
                 self._pending_source = source

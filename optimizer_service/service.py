@@ -13,6 +13,7 @@ import argparse
 import gc
 import sys
 import threading
+import time
 import uuid
 from pathlib import Path
 
@@ -30,6 +31,8 @@ from shared.lifecycle import stop_on_signals
 from .jobs import Job
 from .runlog import JobSpec, RunFolder
 from .service_plant import REQUIRED_SERVICES, ServicePlant
+
+PRESENCE_GRACE_S = 2.0  # how long a submit waits for a required service's liveliness token to arrive
 
 SERVICE = "optimizer"
 
@@ -139,8 +142,15 @@ class OptimizerService:
             what = self.job.state if self.job.state in ("queued", "running", "paused") else \
                 f"{self.job.state}, still writing its report"
             return f"busy: job {self.job.spec.job_id} is {what} (one job at a time per rig)"
-        with self._present_lock:
-            missing = [n for n in REQUIRED_SERVICES if n not in self.present]
+        # A token may still be on its way (a fresh session's liveliness history arrives after its first
+        # queries can: docs/pitfalls.md, the route race): a missing service gets PRESENCE_GRACE_S to show.
+        deadline = time.monotonic() + PRESENCE_GRACE_S
+        while True:
+            with self._present_lock:
+                missing = [n for n in REQUIRED_SERVICES if n not in self.present]
+            if not missing or time.monotonic() >= deadline:
+                break
+            time.sleep(0.05)
         if missing:
             return f"service(s) not present: {', '.join(missing)}"
         return None

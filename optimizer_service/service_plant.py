@@ -38,6 +38,10 @@ class _BridgeChanged(Exception):
     """The bridge's liveliness token went or came back during an actuation (internal to ServicePlant)."""
 
 
+class _Venting(PlantError):
+    """The bridge refused a setpoint because a vent is still running (internal: command() waits it out)."""
+
+
 def services_missing(session: zenoh.Session, keys: Keys, names=REQUIRED_SERVICES, timeout_s: float = 1.0) -> list[str]:
     """Which of ``names`` have no liveliness token right now."""
     present = set(services_present(session, keys, timeout_s))
@@ -212,7 +216,26 @@ class ServicePlant(Plant):
             time.sleep(0.25)
 
     def command(self, a_kpa) -> msg.SetpointReply:
-        """Send one acknowledged setpoint; raise PlantError with the bridge's reason if it is rejected."""
+        """Send one acknowledged setpoint; raise PlantError with the bridge's reason if it is rejected.
+
+        A refusal because the bridge is still venting (the last job's end, or an operator's vent) is waited
+        out, up to ``[jobs] rest_timeout_s``, and the setpoint sent again: a job submitted right after
+        another one ended must not fail on its first actuation.
+        """
+        deadline = time.monotonic() + self.cfg.rest_timeout_s
+        said = False
+        while True:
+            try:
+                return self._command_once(a_kpa)
+            except _Venting as exc:
+                if time.monotonic() >= deadline or self.should_stop():
+                    raise PlantError(str(exc)) from None
+                if not said:
+                    self.on_wait("waiting for the bridge to finish venting before the first setpoint")
+                    said = True
+                time.sleep(0.25)
+
+    def _command_once(self, a_kpa) -> msg.SetpointReply:
         req = msg.SetpointRequest(pressure_kpa=[float(x) for x in a_kpa], source="optimizer",
                                   request_id=uuid.uuid4().hex[:12])
         replies = list(self.session.get(self.keys.bridge_setpoint, payload=msg.encode(req),
@@ -222,7 +245,8 @@ class ServicePlant(Plant):
                 raise PlantError(f"bridge refused the setpoint: {r.err.payload.to_bytes().decode(errors='replace')}")
             reply = msg.decode(r.ok.payload.to_bytes(), msg.SetpointReply)
             if not reply.accepted:
-                raise PlantError(f"bridge rejected the setpoint {req.pressure_kpa}: {reply.reason}")
+                error = _Venting if reply.reason.startswith(msg.REFUSED_WHILE_VENTING) else PlantError
+                raise error(f"bridge rejected the setpoint {req.pressure_kpa}: {reply.reason}")
             return reply
         if services_missing(self.session, self.keys, ("bridge",)):
             raise ServiceUnavailable("bridge is not present (no liveliness token)")

@@ -205,6 +205,11 @@ class SetpointRequest(Message):
     request_id: Name = ""
 
 
+# A setpoint refused because a vent is still running has a reason that starts with this: it is the one
+# refusal a client may wait out (the vent ends when every chamber is at atmosphere) and then send again.
+REFUSED_WHILE_VENTING = "the bridge is venting"
+
+
 class SetpointReply(Message):
     """Reply to a setpoint query: accepted, or rejected with the reason (the bridge never clamps)."""
 
