@@ -104,8 +104,9 @@ def result_table(res: msg.JobResult, rig: RigConfig) -> Table:
 
 
 def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, rig: RigConfig,
-           timeout_s: float | None = None, on_progress=None, run_dir: str = "") -> msg.JobResult:
-    """Print progress of ``job_id`` until its result arrives; Ctrl-C cancels the job.
+           timeout_s: float | None = None, on_progress=None, run_dir: str = "",
+           interrupted: threading.Event | None = None) -> msg.JobResult:
+    """Print progress of ``job_id`` until its result arrives; Ctrl-C cancels the job (and sets ``interrupted``).
 
     ``on_progress(update)`` may return text shown at the end of each row (the demo's clock).
     """
@@ -141,6 +142,8 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
                 extra = on_progress(update) if on_progress is not None else ""
                 console.print("  ".join(progress_row(update)) + (f"  {extra}" if extra else ""))
             except KeyboardInterrupt:
+                if interrupted is not None:
+                    interrupted.set()
                 console.print("[yellow]Ctrl-C: cancelling the job (the rig is brought to rest) ...")
                 reply = request(session, keys, msg.JobCancel(job_id=job_id))
                 if not reply.ok:
@@ -207,7 +210,11 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
                 print(f"{prog}: the optimizer refused the job: {plain_reason(reply.reason)}", file=sys.stderr)
                 return 1
             console.print(f"job {reply.job.job_id} accepted; run folder {reply.job.run_dir}")
-            res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout, run_dir=reply.job.run_dir)
+            interrupted = threading.Event()
+            res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout, run_dir=reply.job.run_dir,
+                         interrupted=interrupted)
+            if res.state == "cancelled" and interrupted.is_set():
+                return 130  # the user's Ctrl-C, as a shell reports it (the job ended cancelled, the rig at rest)
             return 0 if res.state == "done" else 1
     except MannequinError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
