@@ -13,7 +13,6 @@ import argparse
 import gc
 import sys
 import threading
-import time
 import uuid
 from pathlib import Path
 
@@ -74,7 +73,7 @@ class OptimizerService:
         self.rejected = 0
         # who is present, kept from liveliness as it changes: a submit needs no second of listening
         self.present: set[str] = set()
-        self._present_lock = threading.Lock()
+        self._present_cond = threading.Condition()  # notified as tokens come and go
         ss.track(s.liveliness().declare_subscriber(self.keys.health_all, self._on_token, history=True))
 
     def _on_token(self, sample) -> None:  # a Zenoh callback: only updates the set
@@ -82,8 +81,9 @@ class OptimizerService:
             name = self.keys.service_of_health_key(str(sample.key_expr))
         except ValueError:
             return
-        with self._present_lock:
+        with self._present_cond:
             (self.present.add if sample.kind == zenoh.SampleKind.PUT else self.present.discard)(name)
+            self._present_cond.notify_all()
 
     # -- requests -----------------------------------------------------------------------------------
     def serve(self, stop: threading.Event) -> None:
@@ -144,13 +144,9 @@ class OptimizerService:
             return f"busy: job {self.job.spec.job_id} is {what} (one job at a time per rig)"
         # A token may still be on its way (a fresh session's liveliness history arrives after its first
         # queries can: docs/pitfalls.md, the route race): a missing service gets PRESENCE_GRACE_S to show.
-        deadline = time.monotonic() + PRESENCE_GRACE_S
-        while True:
-            with self._present_lock:
-                missing = [n for n in REQUIRED_SERVICES if n not in self.present]
-            if not missing or time.monotonic() >= deadline:
-                break
-            time.sleep(0.05)
+        with self._present_cond:
+            self._present_cond.wait_for(lambda: self.present.issuperset(REQUIRED_SERVICES), PRESENCE_GRACE_S)
+            missing = [n for n in REQUIRED_SERVICES if n not in self.present]
         if missing:
             return f"service(s) not present: {', '.join(missing)}"
         return None
