@@ -638,12 +638,12 @@ def current(rig: RigConfig, rig_path: str | Path | None) -> tuple[RigConfig, str
     """The rig with its calibration file as it is *now* (a service loaded its rig at start; a calibration
     written since applies from the next job) and what changed, "" if nothing. A file that does not load
     keeps the calibration in use, and says why; no file means the rig file as written."""
-    from shared.config import DEFAULT_RIG, _with_calibration
+    from shared.config import DEFAULT_RIG, with_calibration
     from shared.errors import ConfigError
 
     path = Path(rig_path) if rig_path else DEFAULT_RIG
     try:
-        now = _with_calibration(msgspec.structs.replace(rig, calibration=None), path)
+        now = with_calibration(msgspec.structs.replace(rig, calibration=None), path)
     except ConfigError as exc:
         return rig, f"calibration not reloaded, the one in use is kept: {exc}"
     if msgspec.to_builtins(now.calibration) == msgspec.to_builtins(rig.calibration):

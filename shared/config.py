@@ -602,7 +602,7 @@ def load_rig(path: str | Path | None = None) -> RigConfig:
         data = p.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read rig file: {exc.strerror or exc}") from None
-    return _with_calibration(parse_rig(data, source=str(p), base_dir=p.resolve().parent), p)
+    return with_calibration(parse_rig(data, source=str(p), base_dir=p.resolve().parent), p)
 
 
 def calibration_path(rig_path: str | Path) -> Path:
@@ -611,7 +611,7 @@ def calibration_path(rig_path: str | Path) -> Path:
     return p.with_name(p.stem + ".calibration.toml")
 
 
-def _with_calibration(cfg: RigConfig, rig_path: Path) -> RigConfig:
+def with_calibration(cfg: RigConfig, rig_path: Path) -> RigConfig:
     """The rig with its calibration file attached when there is one (a rig without one is as written)."""
     cal = calibration_path(rig_path)
     if cfg.calibration is not None or not cal.is_file():
