@@ -13,12 +13,12 @@ import re
 import subprocess
 from dataclasses import dataclass
 
-import numpy as np
 import pytest
 
 from optimizer_service.runlog import RunFolder
 from shared import messages as msg
 from shared.config import load_rig
+from shared.session import services_present
 from tests.e2e.stack import OPEN, TARGET, Progress, ask, submit
 from tests.support import mannequin, wait_until
 
@@ -112,9 +112,18 @@ def test_estop_mid_job_fails_it_safely_and_absent_services_are_named(stack, clie
     assert not msg.decode(replies[0].ok.payload.to_bytes(), msg.EstopReply).engaged
 
     stack.kill("scanner")
-    refused = wait_until(lambda: (r := submit(client, keys, max_steps=1)) and not r.ok and "scanner" in r.reason
-                         and r, 30, "a submit refused because the scanner is absent")
-    assert "not present" in refused.reason
+    # after a kill -9 the scanner's token goes only when the router notices the dead link
+    wait_until(lambda: "scanner" not in services_present(client, keys, 0.5), 30, "the scanner's token to go")
+
+    def refused():
+        r = submit(client, keys, max_steps=1)
+        if r.ok:  # the optimizer had not heard of the token's loss yet: cancel that job, and ask again
+            ask(client, keys, msg.JobCancel(job_id=r.job.job_id))
+            wait_until(lambda: progress.result(r.job.job_id), 60, "the cancelled job's result")
+            return None
+        return r if "scanner" in r.reason else None
+
+    assert "not present" in wait_until(refused, 30, "a submit refused because the scanner is absent").reason
     stack.start("scanner")
 
 
