@@ -471,6 +471,21 @@ def _scan(s: Slicer, ys: np.ndarray, *, partial: float | None = PARTIAL_AREA, **
     return out
 
 
+def _arms_clear(loops: list[Loop]) -> bool:
+    """False if a piece beside the torso (an arm) reaches as far in as the torso reaches out: one surface
+    that a hole cut open into two pieces, not an arm apart from the torso."""
+    mid = [lp for lp in loops if lp.xz[:, 0].min() < 0.0 < lp.xz[:, 0].max()]
+    if not mid:
+        return False
+    for sign in (-1.0, 1.0):
+        reach = max(float((sign * lp.xz[:, 0]).max()) for lp in mid)
+        # an arm reaches farther out than the torso (a piece of the torso's own side that a hole cut off does not)
+        side = [lp for lp in loops if (sign * lp.xz[:, 0]).min() > 0.0 and (sign * lp.xz[:, 0]).max() > reach + 0.02]
+        if side and min(float((sign * lp.xz[:, 0]).min()) for lp in side) <= reach:
+            return False
+    return True
+
+
 def _landmarks(s: Slicer, cues: dict) -> tuple[dict, float, str, np.ndarray]:
     """(landmark heights, natural-waist height, rule, torso area centroid (x, z) there), provisional frame."""
     vp = s.v
@@ -486,6 +501,12 @@ def _landmarks(s: Slicer, cues: dict) -> tuple[dict, float, str, np.ndarray]:
                                 "(arms touching the torso, or holes under the arms wider than "
                                 f"{HOLE_GAP_M * 100:.0f} cm); scan with the arms away from the body (A-pose)")
     armpit = float(ys[valid[drops[0] + 1]])
+    # a hole where an arm meets the torso cuts both open, so the arm looks separate before it is: the
+    # underarm is the first height (going down) where each arm's piece lies wholly outside the torso's
+    for y in np.arange(armpit, armpit - 0.05, -SLICE_STEP_M):
+        if _arms_clear(s.section(float(y), stitch=False)):
+            armpit = float(y)
+            break
     # crotch: going down from the underarm, the highest section where no loop crosses the mid-plane
     ys = np.arange(armpit - 0.1, lo + 0.3 * h, -SLICE_STEP_M)
     # no torso for 1 cm on end (a piece cut off by a hole is still a torso above the crotch)

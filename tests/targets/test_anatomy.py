@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from optimizer_service.anatomy import (RegistrationError, Slicer, _natural_waist, cut_roi, hull_perimeter, radial_map,
-                                       radial_points, register_body, torso_loop)
+from optimizer_service.anatomy import (Damage, RegistrationError, Slicer, _natural_waist, cut_roi, hull_perimeter, radial_map,
+                                       damage_scan, radial_points, register_body, torso_loop)
 from optimizer_service.objective import Target
 from shared.geometry import Mesh, bodies_dir, load_mesh, make_transform, pose_delta, rotation_about
 
@@ -135,3 +135,16 @@ def test_two_minima_as_narrow_within_the_noise_take_the_one_nearer_the_band_midd
     assert y == pytest.approx(-0.02, abs=0.002) and rule == "narrowest torso girth in the waist band"
     y, rule = _natural_waist(ys, 0.9 - 0.01 * ys, band)  # no narrowing: the middle
     assert y == pytest.approx(0.01) and rule.startswith("midpoint")
+
+
+def test_holes_under_the_arms_do_not_raise_the_underarm(full_body, manifest):
+    # dev_04 has no narrowing: its waist is the band's middle, and the band comes from the underarm. A hole
+    # where an arm meets the torso cuts both open, so the arm looked separate 4–6 mm too high
+    body = full_body("dev_04")
+    holed = damage_scan(body, np.random.default_rng(0), Damage(noise_m=0.0, holes=0, sole_m=0.0, spikes=0, fragments=0),
+                        landmarks_y_m=manifest["dev_04"]["landmarks_y_m"])
+    clean, cut = register_body(body), register_body(holed)
+    height = lambda reg: reg.landmarks_y_m["armpit"] - reg.transform[1, 3]  # noqa: E731  (in the body's own frame)
+    lift_mm = (height(cut) - height(clean)) * 1000
+    assert abs(lift_mm) < 1.5, lift_mm
+    assert pose_delta(cut.transform)[1] < 2.0
