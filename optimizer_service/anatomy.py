@@ -323,6 +323,19 @@ def _surface_samples(v: np.ndarray, t: np.ndarray, n: int, seed: int = 0) -> tup
     return p, nrm
 
 
+def _holes_capped(v: np.ndarray, t: np.ndarray, max_size_m: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """The surface with every hole up to ``max_size_m`` across closed by a flat patch (Open3D's
+    ``fill_holes``, VTK's filter): where the scanner saw nothing, the area moments still count a skin."""
+    import open3d as o3d
+
+    m = o3d.t.geometry.TriangleMesh()
+    m.vertex.positions = o3d.core.Tensor(np.ascontiguousarray(v, np.float64))
+    m.triangle.indices = o3d.core.Tensor(np.ascontiguousarray(t, np.int64))
+    f = m.fill_holes(hole_size=max_size_m)
+    # copies: .numpy() is a view into memory that goes with ``f``
+    return np.array(f.vertex.positions.numpy(), np.float64), np.array(f.triangle.indices.numpy(), np.int64)
+
+
 def _mirror_plane(points: np.ndarray, normals: np.ndarray, n0: np.ndarray, c0: np.ndarray,
                   stages=(0.05, 0.02, 0.01)) -> tuple[np.ndarray, np.ndarray, float]:
     """Refine a mirror-symmetry plane (normal ``n0`` through ``c0``) by ICP of the mirrored cloud onto
@@ -359,10 +372,13 @@ def register_body(mesh: Mesh) -> Registration:
         raise RegistrationError(f"{mesh.name or 'scan'}: only {len(t)} triangles after cleaning; not a full-body scan")
     notes: list[str] = []
     cues: dict[str, float] = {}
-    # 1. principal axes of the surface (area weighted): the longest is the body's long axis
+    # 1. principal axes of the surface (area weighted), holes capped: the longest is the body's long axis.
+    # A scanner misses the soles; the feet reach forward, so without the caps the axis tilts by ~0.4°
+    # (the mirror plane below uses the surface as scanned: a flat cap on one side would break the symmetry)
+    capped, _ = _surface_samples(*_holes_capped(v, t), 40000)
+    c = capped.mean(axis=0)
+    w, u = np.linalg.eigh(np.cov((capped - c).T))
     pts, nrm = _surface_samples(v, t, 40000)
-    c = pts.mean(axis=0)
-    w, u = np.linalg.eigh(np.cov((pts - c).T))
     long_axis = u[:, 2]
     extent = float(np.ptp(pts @ long_axis))
     if not STATURE_RANGE_M[0] <= extent <= STATURE_RANGE_M[1]:
@@ -379,8 +395,8 @@ def register_body(mesh: Mesh) -> Registration:
     if not np.isfinite(rmse) or rmse > 0.02:
         raise RegistrationError(f"{mesh.name or 'scan'}: no left/right mirror plane found (mirror fit RMSE "
                                 f"{rmse * 1000:.0f} mm); is this one whole standing body?")
-    lateral = lateral - (lateral @ long_axis) * long_axis  # the sagittal normal is perpendicular to the long axis
-    lateral /= np.linalg.norm(lateral)
+    # up lies in the mirror plane: the long axis's sideways lean (the area moments of an imperfect scan) is
+    # not allowed to tilt the plane, which symmetry fixes better
     up = long_axis - (long_axis @ lateral) * lateral
     up /= np.linalg.norm(up)
     # origin of the provisional frame: on the mirror plane, at the centroid height
