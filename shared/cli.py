@@ -192,6 +192,13 @@ def check_shared_options(argv: list[str]) -> str | None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:  # also during the subcommand's imports (open3d, zenoh: up to a second)
+        return 130
+
+
+def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     argparse.ArgumentParser._get_formatter = _plain_formatter  # every subcommand's parser, plain help
     parser = argparse.ArgumentParser(
@@ -213,10 +220,7 @@ def main(argv: list[str] | None = None) -> int:
         if problem:
             print(f"mannequin {ns.command}: {problem}", file=sys.stderr)
             return 2
-    try:
-        return int(func(rest) or 0)
-    except KeyboardInterrupt:
-        return 130
+    return int(func(rest) or 0)
 
 
 if __name__ == "__main__":
