@@ -33,6 +33,9 @@ from .sources import RawFrame, SourceError, SourceFinished, make_source
 
 SERVICE = "scanner"
 HISTORY_FRAMES = 96  # raw frames kept for captures (>= the largest n_frames, 64)
+# the virtual source keeps rendering this long after the last capture asked (a job's next capture is due
+# within seconds); after that an idle stack renders nothing until a capture or a live subscriber comes
+WANTED_HOLD_S = 10.0
 MAX_CAPTURES = 8  # captures waiting at once; more are rejected as busy
 RESERVED_CAPTURES = 2  # of those, kept for the optimizer (requester "optimizer"): others cannot block a job
 RESERVED_FOR = "optimizer"
@@ -125,7 +128,9 @@ class ScannerService:
             "process_ms": 0.0, "source_skipped": 0, "unwatched": 0, "watched": False,
         }
         self._seq = 0
-        self.source = make_source(rig, self._on_source_error, self._latest_surface)
+        self._waiting = 0  # captures waiting for frames
+        self._last_wanted = time.monotonic()  # render from the start: a first capture finds frames at once
+        self.source = make_source(rig, self._on_source_error, self._latest_surface, self._wanted)
 
     # ---------------------------------------------------------------------------------------------
     def start(self) -> None:
@@ -164,7 +169,7 @@ class ScannerService:
         c.update(source=self.cfg.source, description=self.source.description(), rate_hz=self.cfg.rate_hz,
                  rate_achieved_hz=round(self._meter.rate_hz(), 3),
                  drops=self._slot.dropped + c["source_skipped"], frame_id="mannequin" if self.cfg.apply_extrinsic
-                 else "scanner")
+                 else "scanner", idle_ticks=getattr(self.source, "idle_ticks", 0))
         return c
 
     def _event(self, kind: str, code: str, message: str, severity: str = "info") -> None:
@@ -365,17 +370,30 @@ class ScannerService:
         with self._lock:
             self.counters["captures_ok" if ok else "captures_failed"] += 1
 
+    def _wanted(self) -> bool:
+        """Whether frames are needed now: a capture waits, one came within WANTED_HOLD_S (a job's next is
+        due soon), or the live cloud has a subscriber. The virtual source renders only then."""
+        with self._lock:
+            if self._waiting or time.monotonic() - self._last_wanted < WANTED_HOLD_S:
+                return True
+        return self._watched()
+
     def _frames_after(self, after_ns: int, n: int, timeout_s: float) -> list[tuple[int, RawFrame]] | None:
         deadline = time.monotonic() + timeout_s
         with self._history_cond:
-            while True:
-                got = [(s, f) for s, f in self._history if f.stamp_ns > after_ns][:n]
-                if len(got) >= n:
-                    return got
-                left = deadline - time.monotonic()
-                if left <= 0 or self.stop.is_set():
-                    return None
-                self._history_cond.wait(min(left, 0.5))
+            self._waiting += 1
+            try:
+                while True:
+                    self._last_wanted = time.monotonic()
+                    got = [(s, f) for s, f in self._history if f.stamp_ns > after_ns][:n]
+                    if len(got) >= n:
+                        return got
+                    left = deadline - time.monotonic()
+                    if left <= 0 or self.stop.is_set():
+                        return None
+                    self._history_cond.wait(min(left, 0.5))
+            finally:
+                self._waiting -= 1
 
     def _capture(self, query, request: msg.CaptureRequest, slot: threading.BoundedSemaphore) -> None:
         try:

@@ -97,16 +97,22 @@ class VirtualSource:
     """Ray-casts the newest simulated surface at ``rate_hz`` with :class:`VirtualScanner`.
 
     ``latest_surface()`` returns the newest ``SimSurface`` (or None); a surface older than ``stall_s``
-    or none at all is a stall (raised as SourceError, so the service reports and retries).
+    or none at all is a stall (raised as SourceError, so the service reports and retries). ``wanted()``
+    (None: always) says whether anyone needs frames now: a ray-cast costs ~40 ms of CPU, and a real camera
+    streams by itself but this one would render for nobody (37 % of a core on an idle stack); ticks
+    without demand render nothing.
     """
 
     name = "virtual"
 
-    def __init__(self, rig: RigConfig, latest_surface: Callable[[], object | None], on_error: ErrorSink):
+    def __init__(self, rig: RigConfig, latest_surface: Callable[[], object | None], on_error: ErrorSink,
+                 wanted: Callable[[], bool] | None = None):
         from simulation.virtual_scanner import VirtualScanner
 
         self.cfg = rig.scanner
         self.latest_surface = latest_surface
+        self.wanted = wanted
+        self.idle_ticks = 0
         self.on_error = on_error
         self.scanner = VirtualScanner(self.cfg)
         self.ticker = _Ticker(self.cfg.rate_hz)
@@ -130,6 +136,9 @@ class VirtualSource:
                                   f"(is `mannequin sim` running?)")
             if self._mesh is None:
                 continue  # still waiting for the first surface
+            if self.wanted is not None and not self.wanted():
+                self.idle_ticks += 1
+                continue
             v, t, stamp_ns = self._mesh
             yield RawFrame(self.scanner.scan(v, t), stamp_ns, f"surface {self._mesh_seq}")
 
@@ -417,13 +426,14 @@ class RealSenseSource:
         return f"Intel RealSense {what}, decimation {c.decimation}, at {self.cfg.rate_hz:g} Hz"
 
 
-def make_source(rig: RigConfig, on_error: ErrorSink, latest_surface: Callable[[], object | None] | None = None) -> Source:
-    """The source named by ``[scanner].source``."""
+def make_source(rig: RigConfig, on_error: ErrorSink, latest_surface: Callable[[], object | None] | None = None,
+                wanted: Callable[[], bool] | None = None) -> Source:
+    """The source named by ``[scanner].source`` (``wanted``: the virtual source renders only while true)."""
     kind = rig.scanner.source
     if kind == "virtual":
         if latest_surface is None:
             raise ValueError("the virtual source needs latest_surface (the service's sim/surface feed)")
-        return VirtualSource(rig, latest_surface, on_error)
+        return VirtualSource(rig, latest_surface, on_error, wanted)
     if kind == "replay":
         return ReplaySource(rig, on_error)
     if kind == "watch":

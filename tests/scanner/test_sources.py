@@ -195,3 +195,29 @@ def test_rig_config_rejects_bad_scanner_fields():
     for bad in ({"crop_polygon_m": [[0, 0], [1, 1]]}, {"retry_min_s": 5.0, "retry_max_s": 1.0}):
         with pytest.raises(msgspec.ValidationError):
             msgspec.convert({"scanner": bad}, RigConfig)
+
+
+def test_the_virtual_source_renders_only_while_frames_are_wanted():
+    from scanner_service.sources import VirtualSource
+    from shared import messages as msg
+
+    v = np.array([[-0.3, -0.3, 0.0], [0.3, -0.3, 0.0], [0.3, 0.3, 0.0], [-0.3, 0.3, 0.0]])
+    t = np.array([[0, 1, 2], [0, 2, 3]], dtype=np.int32)
+    mesh = msg.MeshData(vertices=msg.NDArray.from_numpy(v), triangles=msg.NDArray.from_numpy(t))
+    surface = msg.SimSurface(seq=1, stamp_ns=5, mesh=mesh, pressure_kpa=[0.0] * 4)
+    wanted = threading.Event()
+    src = VirtualSource(rig_with(source="virtual", rate_hz=50.0, stall_s=60.0), lambda: surface, Errors(),
+                        wanted.is_set)
+    src.open()
+    frames, stop = [], threading.Event()
+    th = threading.Thread(target=lambda: frames.extend(f for f in src.frames(stop)), daemon=True)
+    th.start()
+    try:
+        wait_until(lambda: src.idle_ticks >= 10, 10, "idle ticks")  # 50 Hz: ticks go by, nothing is cast
+        assert frames == []
+        wanted.set()
+        wait_until(lambda: len(frames) >= 3, 10, "frames once wanted")
+        assert all(f.stamp_ns == 5 for f in frames)  # the surface's own stamp, not the time it was cast
+    finally:
+        stop.set()
+        th.join(5)
