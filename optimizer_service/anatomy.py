@@ -374,11 +374,9 @@ def register_body(mesh: Mesh) -> Registration:
     cues: dict[str, float] = {}
     # 1. principal axes of the surface (area weighted), holes capped: the longest is the body's long axis.
     # A scanner misses the soles; the feet reach forward, so without the caps the axis tilts by ~0.4°
-    # (the mirror plane below uses the surface as scanned: a flat cap on one side would break the symmetry)
-    capped, _ = _surface_samples(*_holes_capped(v, t), 40000)
-    c = capped.mean(axis=0)
-    w, u = np.linalg.eigh(np.cov((capped - c).T))
-    pts, nrm = _surface_samples(v, t, 40000)
+    pts, nrm = _surface_samples(*_holes_capped(v, t), 40000)
+    c = pts.mean(axis=0)
+    w, u = np.linalg.eigh(np.cov((pts - c).T))
     long_axis = u[:, 2]
     extent = float(np.ptp(pts @ long_axis))
     if not STATURE_RANGE_M[0] <= extent <= STATURE_RANGE_M[1]:
