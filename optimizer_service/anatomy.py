@@ -3,7 +3,7 @@
 A customer's scan comes in any rigid pose. The mannequin frame is defined by the body itself (+Y up,
 +Z anterior, +X the body's left, origin on the mid-sagittal plane at the natural waist, at the area
 centroid of the torso section there), so the scan is put into it from its own anatomy, never fitted
-to the mannequin. Pure numpy/scipy (Open3D only for connected components and ICP); no I/O.
+to the mannequin. Pure numpy/scipy (Open3D for hole filling, ICP and subdivision); no I/O.
 """
 
 from __future__ import annotations
@@ -324,8 +324,9 @@ def _surface_samples(v: np.ndarray, t: np.ndarray, n: int, seed: int = 0) -> tup
 
 
 def _holes_capped(v: np.ndarray, t: np.ndarray, max_size_m: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
-    """The surface with every hole up to ``max_size_m`` across closed by a flat patch (Open3D's
-    ``fill_holes``, VTK's filter): where the scanner saw nothing, the area moments still count a skin."""
+    """The surface with every hole that fits in a sphere of radius ``max_size_m`` closed by a patch over
+    its rim (Open3D's ``fill_holes``, VTK's filter): where the scanner saw nothing, the area moments
+    still count a skin."""
     import open3d as o3d
 
     m = o3d.t.geometry.TriangleMesh()
