@@ -62,7 +62,7 @@ def solve_main(argv: list[str] | None = None) -> int:
     from optimizer_service.plant import load_plant
     from optimizer_service.report import write_report
     from optimizer_service.solvers import Record, setup_solver
-    from optimizer_service.targets import load_target
+    from optimizer_service.targets import default_pose_mode, load_target, write_registration
 
     parser = solve_parser()
     args = parser.parse_args(argv)
@@ -82,7 +82,9 @@ def solve_main(argv: list[str] | None = None) -> int:
             print(f"mannequin solve: {notice}", flush=True)
         mesh, target_name = loaded.mesh, loaded.name
         solver_name = args.solver or rig.optimizer.solver
-        solver, sampler = setup_solver(rig, mesh, solver=solver_name, pose_mode=args.pose_mode,
+        # a target registered by its anatomy is in the body's own frame: fixed, unless asked otherwise
+        pose_mode = default_pose_mode(loaded, args.pose_mode)
+        solver, sampler = setup_solver(rig, mesh, solver=solver_name, pose_mode=pose_mode,
                                        initial_kpa=args.initial, max_steps=args.max_steps,
                                        max_actuations=args.max_actuations, align=args.align)
         options = {"seed": args.seed}
@@ -148,6 +150,7 @@ def solve_main(argv: list[str] | None = None) -> int:
         path = write_report(out, res, job_id=Path(out).name, wall_s=wall_s, state=state,
                             chamber_names=rig.chamber_names, extra=extra, figures=not args.no_figures,
                             best_reachable_mm=None if reach is None else reach.mean_err_mm)
+        registration = write_registration(out, loaded)  # the transform and the landmarks, beside result.json
     except OSError as exc:
         print(f"mannequin solve: error: cannot write the report to {out}: {exc}", file=sys.stderr)
         return 1
@@ -165,4 +168,6 @@ def solve_main(argv: list[str] | None = None) -> int:
         print(f"  best reachable {reach.mean_err_mm:.2f} mm, reached {res.mean_err_mm:.2f} mm "
               f"({res.mean_err_mm / max(reach.mean_err_mm, 1e-9):.2f}x)", flush=True)
     print(f"  report: {path}", flush=True)
+    if registration is not None:
+        print(f"  registration: {registration}", flush=True)
     return {"done": 0, "cancelled": 130}.get(state, 1)

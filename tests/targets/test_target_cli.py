@@ -70,3 +70,20 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_no_target(tmp_path):
     proc.stop()
     assert "interrupted; nothing written" in proc.output and "Traceback" not in proc.output, proc.output
     assert not list(tmp_path.glob("t.*"))
+
+
+def test_solve_from_a_full_body_scan_fixes_the_pose_and_keeps_the_registration(tmp_path, scan_file, capsys):
+    # issue 19.3: `fixed` is the default for an anatomically registered target, and the transform and
+    # landmarks are kept beside result.json (mannequin run does both through the job service)
+    from optimizer_service.cli import solve_main
+
+    path, motion = scan_file("dev_02", 5, "mm")
+    out = tmp_path / "solve"
+    rc = solve_main([str(path), "--solver", "lm", "--max-actuations", "1", "--nodes", "300", "--no-figures",
+                     "--out", str(out)])
+    assert rc == 0, capsys.readouterr()
+    assert json.loads((out / "result.json").read_text())["pose_mode"] == "fixed"
+    reg = json.loads((out / "registration.json").read_text())
+    angle_deg, origin_mm = pose_delta(np.array(reg["transform_scan_to_mannequin"]) @ motion)
+    assert angle_deg < 2.0 and origin_mm < 6.0
+    assert "registration: " in capsys.readouterr().out
