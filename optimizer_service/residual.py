@@ -398,6 +398,9 @@ class ResidualSolver(Solver):
             self.trust_kpa = min(2.0 * self.trust_kpa, float(np.max(self.hi - self.lo)))
         return ev_t
 
+    def _tie_mm2(self, ev: Evaluation) -> float:
+        return max(super()._tie_mm2(ev), noise_floor_mm2(ev, self.noise_mm))
+
     def result(self):
         res = super().result()
         res.extra = {"noise_mm": self.noise_mm, "model_solves": self.model_solves, "model_s": self.model_s,

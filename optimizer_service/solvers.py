@@ -28,6 +28,10 @@ from shared.config import OptimizerConfig
 from shared.errors import MannequinError
 from shared.registry import SOLVERS
 
+# A measured shape replaces the accepted point in a result only when its D is lower by more than this
+# share of the accepted point's D (or, for the residual solvers, their noise floor if larger): below it,
+# noise and the pose fitted to the accepted point decide, and the result would jump between pressures.
+BEST_TIE_FRACTION = 0.02
 
 
 class ReplayMismatch(MannequinError):
@@ -351,16 +355,34 @@ class Solver:
         yield  # pragma: no cover
 
     # ---- result ------------------------------------------------------------------------------
+    def _tie_mm2(self, ev: Evaluation) -> float:
+        """Two shapes whose D differ by less than this are a tie (scan noise, the pose fitted to one)."""
+        return BEST_TIE_FRACTION * ev.D
+
+    def _best_measured(self) -> tuple[Record, Evaluation]:
+        """The accepted point, or a measured one that came clearly closer under the final pose: a stop
+        (the budget, Ctrl-C) can cut a solver off with a better probe not yet taken up, and what a solve
+        reports is the best shape the rig showed. A tie keeps the accepted point."""
+        best, best_ev = self.base, self.base_eval
+        bar = best_ev.D - self._tie_mm2(best_ev)
+        for rec in self.history:
+            if rec is not self.base:
+                ev = self._evaluate(rec)
+                if ev.D < min(bar, best_ev.D):
+                    best, best_ev = rec, ev
+        return best, best_ev
+
     def result(self) -> "SolveResult":
         if self.base is None:
             raise RuntimeError("the solver has not measured anything yet")
-        given = self.objective.evaluate(self.base.obs.points_m, self.base.obs.normals, np.eye(4))
-        return SolveResult(solver=self.name, a_opt_kpa=self.base.a_kpa.copy(), evaluation=self.base_eval,
+        best, ev = self._best_measured()
+        given = self.objective.evaluate(best.obs.points_m, best.obs.normals, np.eye(4))
+        return SolveResult(solver=self.name, a_opt_kpa=best.a_kpa.copy(), evaluation=ev,
                            given_frame=given, pose=self.pose.pose.copy(), pose_mode=self.pose.mode,
                            pose_bound_hit=bool(self.pose.bound_hit), steps=self.steps,
                            broyden_steps=self.broyden_steps, actuations=len(self.history),
                            history=list(self.history), reason=self.reason, icp=list(self.pose.history),
-                           best=self.base)
+                           best=best)
 
 
 class GdsSolver(Solver):

@@ -192,3 +192,19 @@ def test_records_and_results_encode_as_bus_messages():
     back = decode(encode(job_result(res, job_id="j1", wall_s=1.5)), JobResult)
     assert back.actuations == 8 and back.a_opt_kpa == [float(x) for x in res.a_opt_kpa]
     assert back.D_history == [h.D for h in res.history]
+
+
+@pytest.mark.parametrize("name", ["gds", "lm"])
+def test_a_budget_that_cuts_a_step_short_reports_the_best_shape_measured(name):
+    # cut off among its first probes: the base (zero pressure) is still the accepted point, but a probe
+    # that inflated a chamber already came closer; the result is what the rig showed, not the base
+    rig = load_rig()
+    target, sampler, obj, plant, options = _setup(rig, max_actuations=rig.k)
+    solver = _make(name, rig, target, obj, options)
+    res = run(solver, plant, sampler)
+    assert res.actuations == rig.k and "budget" in res.reason
+    d = [obj.evaluate(h.obs.points_m, h.obs.normals, np.eye(4)).D for h in res.history]  # fixed pose
+    assert int(np.argmin(d)) > 0, d  # some probe was better than the start
+    assert res.D == pytest.approx(min(d))
+    np.testing.assert_array_equal(res.a_opt_kpa, res.history[int(np.argmin(d))].a_kpa)
+    assert res.best is res.history[int(np.argmin(d))]
