@@ -32,18 +32,11 @@ sys.path.insert(0, str(ROOT))
 
 from optimizer_service.anatomy import RegistrationError, damage_scan, random_motion, register_body  # noqa: E402
 from optimizer_service.objective import Target  # noqa: E402
-from optimizer_service.targets import load_target  # noqa: E402
+from optimizer_service.targets import load_target, manifest_bodies  # noqa: E402
 from shared.config import DEFAULT_RIG, load_rig  # noqa: E402
 from shared.geometry import Mesh, bodies_dir, load_mesh, pose_delta, save_mesh  # noqa: E402
 
 ANGLE_DEG, ORIGIN_MM, GIRTH_PCT = 2.0, 3.0, 1.0
-
-
-def bodies() -> dict[str, dict]:
-    man = json.loads((bodies_dir() / "manifest.json").read_text())
-    out = {b["name"]: b for b in man["bodies"]}
-    out["mannequin_base"] = man["mannequin_base"]
-    return out
 
 
 def roi_distance_mm(cut: Mesh, reference: Target, rig) -> float:
@@ -93,7 +86,7 @@ def main(argv: list[str] | None = None) -> int:
     rig = load_rig(DEFAULT_RIG)
     if args.solve:
         return solve_comparison(args.solve, rig, args.seed)
-    info = bodies()
+    info = manifest_bodies()
     names = args.bodies or sorted(info)
     rows, base_rows = [], []
     load0 = os.getloadavg()
@@ -130,7 +123,7 @@ def solve_comparison(names: list[str], rig, seed: int) -> int:
     from optimizer_service.plant import load_plant
     from optimizer_service.solvers import observe, run, setup_solver
 
-    info = bodies()
+    info = manifest_bodies()
     print("| body | frame error of the scan | from the original RoI: a_opt kPa, mean / max mm, D mm² | "
           "from the moved scan: a_opt kPa, mean / max mm on its own cut | the moved scan's a_opt on the "
           "original RoI: D mm², mean mm |\n| --- | --- | --- | --- | --- |")

@@ -14,7 +14,6 @@ registration's remaining pitch error. Seeded: the same command gives the same ta
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -26,16 +25,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from optimizer_service.anatomy import WAIST_BAND_FRACTION, Slicer, _waist  # noqa: E402
+from optimizer_service.targets import manifest_bodies  # noqa: E402
 from shared.geometry import bodies_dir, load_mesh, rotation_about  # noqa: E402
 
 LIMIT_MM = 3.0
-
-
-def bodies() -> dict[str, dict]:
-    man = json.loads((bodies_dir() / "manifest.json").read_text())
-    out = {b["name"]: b for b in man["bodies"]}
-    out["mannequin_base"] = man["mannequin_base"]
-    return out
 
 
 def waist_mm(vertices: np.ndarray, triangles: np.ndarray, landmarks: dict) -> float:
@@ -55,7 +48,7 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     if args.copies < 1 or any(n < 0 for n in args.noise_mm):
         p.error("--copies must be at least 1 and --noise-mm not negative")
-    info = bodies()
+    info = manifest_bodies()
     t0, load0 = time.perf_counter(), os.getloadavg()[0]
     rot = rotation_about([1.0, 0.0, 0.0], np.radians(args.tilt_deg))
     meshes = {}

@@ -147,16 +147,27 @@ def default_pose_mode(loaded: LoadedTarget, requested: str | None) -> str | None
 # ----------------------------------------------------------------------------------------------------
 # the report (JSON) and the run folder
 
-def manifest_comparison(name: str, reg: Registration) -> dict:
-    """Girths and landmarks beside the bundled manifest's (same definitions; values when the scan is a
-    bundled body)."""
-    man = json.loads((bodies_dir() / "manifest.json").read_text())
-    out: dict = {"definitions": {"girths": man.get("girths"), "frame": man.get("frame")}}
-    base = name[: -len("_full")] if name.endswith("_full") else name
+def read_manifest() -> dict:
+    """The bundled bodies' ``manifest.json`` (data/bodies/README.md)."""
+    return json.loads((bodies_dir() / "manifest.json").read_text())
+
+
+def manifest_bodies(man: dict | None = None) -> dict[str, dict]:
+    """The manifest's entry of every bundled body by name, the mannequin base included."""
+    man = read_manifest() if man is None else man
     bodies = {b["name"]: b for b in man.get("bodies", [])}
     if "mannequin_base" in man:
         bodies["mannequin_base"] = man["mannequin_base"]
-    body = bodies.get(base)
+    return bodies
+
+
+def manifest_comparison(name: str, reg: Registration) -> dict:
+    """Girths and landmarks beside the bundled manifest's (same definitions; values when the scan is a
+    bundled body)."""
+    man = read_manifest()
+    out: dict = {"definitions": {"girths": man.get("girths"), "frame": man.get("frame")}}
+    base = name[: -len("_full")] if name.endswith("_full") else name
+    body = manifest_bodies(man).get(base)
     if body is not None:
         out["bundled_body"] = base
         out["girths"] = {k: {"measured_m": round(v, 4), "manifest_m": body["girths_m"].get(k),
@@ -197,5 +208,5 @@ def write_registration(run_dir: str | Path, loaded: LoadedTarget) -> Path | None
     return p
 
 
-__all__ = ["LoadedTarget", "RegistrationError", "UNITS", "default_pose_mode", "load_target", "manifest_comparison",
-           "registration_json", "registration_record", "resolve_target", "write_registration"]
+__all__ = ["LoadedTarget", "RegistrationError", "UNITS", "default_pose_mode", "load_target", "manifest_bodies",
+           "manifest_comparison", "read_manifest", "registration_json", "registration_record", "resolve_target", "write_registration"]

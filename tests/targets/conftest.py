@@ -2,21 +2,17 @@
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
 from optimizer_service.anatomy import damage_scan, random_motion
+from optimizer_service.targets import manifest_bodies
 from shared.geometry import Mesh, bodies_dir, load_mesh, save_mesh
 
 
 @pytest.fixture(scope="session")
 def manifest() -> dict:
-    man = json.loads((bodies_dir() / "manifest.json").read_text())
-    out = {b["name"]: b for b in man["bodies"]}
-    out["mannequin_base"] = man["mannequin_base"]
-    return out
+    return manifest_bodies()
 
 
 @pytest.fixture(scope="session")
