@@ -384,7 +384,6 @@ class ScannerService:
             self._waiting += 1
             try:
                 while True:
-                    self._last_wanted = time.monotonic()
                     got = [(s, f) for s, f in self._history if f.stamp_ns > after_ns][:n]
                     if len(got) >= n:
                         return got
@@ -394,6 +393,7 @@ class ScannerService:
                     self._history_cond.wait(min(left, 0.5))
             finally:
                 self._waiting -= 1
+                self._last_wanted = time.monotonic()  # the hold runs from the end of the wait
 
     def _capture(self, query, request: msg.CaptureRequest, slot: threading.BoundedSemaphore) -> None:
         try:
