@@ -7,16 +7,24 @@ after are printed with the change, and the result as the ``[scanner] extrinsic``
 file (``--write`` puts it there). The scan comes from a file (points in the scanner frame, e.g. the vendor software's export) or
 from the running scanner service (one capture, mapped back to the scanner frame with the current
 extrinsic). :func:`calibrate_extrinsic` is the pure part.
+
+A scan of an inflated skin would move the extrinsic by the skin's lift, so a capture is taken only when
+the rig is vented: the bridge's ``bridge/state`` shows every chamber within ``VENTED_TOL_KPA`` of 0, no
+setpoint above it, and no job is queued, running or paused (:func:`not_vented` decides). A scan from a
+file has no rig to ask: it is taken as a zero-pressure scan, and the command says so.
 """
 
 from __future__ import annotations
 
 import argparse
+import queue
 import re
 import shutil
 import sys
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 
@@ -29,6 +37,15 @@ from shared.transforms import invert_transform, pose_delta, transform_points
 PASSES_M = (0.04, 0.015, 0.006, 0.003)
 TARGET_POINTS = 200_000  # core mesh samples (with normals) the scan is registered against
 SOURCE_VOXEL_M = 0.003
+
+# A chamber reading within this of 0 kPa gauge counts as vented: as ``mannequin doctor``'s sensors-zeroed
+# check (deploy/doctor.py ZERO_TOL_KPA), so a rig that passes it reads vented here; far below the skin's
+# opening pressure (2 kPa), under which the skin lies on the core.
+VENTED_TOL_KPA = 0.3
+STATE_WINDOW_S = 0.5  # bridge states averaged per chamber (sensor noise) before the capture
+STATE_WAIT_S = 5.0  # how long to wait for the bridge's first state
+JOB_QUERY_S = 3.0  # how long the optimizer has to say whether a job runs
+ACTIVE_JOB_STATES = ("queued", "running", "paused")
 
 
 @dataclass
@@ -96,18 +113,99 @@ def _scan_from_file(path: str) -> np.ndarray:
     return pts
 
 
+class RigNotVented(MannequinError):
+    """The rig is (or may be) under pressure: no zero-pressure scan can be taken now."""
+
+
+def not_vented(states, job, chamber_names: Sequence[str], tol_kpa: float = VENTED_TOL_KPA) -> str | None:
+    """Why the rig does not count as vented, or None when it does.
+
+    ``states`` are the bridge's ``BridgeState`` messages of a short window (the mean of each chamber is
+    compared, so one noisy reading does not decide); ``job`` is the optimizer's current ``JobStatus``
+    (None: no optimizer, or no job). The newest state's setpoint counts too: a setpoint above the
+    tolerance is about to inflate the rig.
+    """
+    if job is not None and job.state in ACTIVE_JOB_STATES:
+        return (f"job {job.job_id} is {job.state}: it moves the chambers; cancel it and vent the rig first "
+                "(mannequin vent)")
+    if not states:
+        return "no bridge state arrived, so nothing says the rig is vented"
+    mean = np.mean([s.measured_kpa for s in states], axis=0)
+    setpoint = np.asarray(states[-1].setpoint_kpa, dtype=np.float64)
+    active = states[-1].mode == "active"
+    names = list(chamber_names) if len(chamber_names) == len(mean) else [f"channel {i}" for i in range(len(mean))]
+    over = [f"{n} {p:.2f} kPa" for n, p in zip(names, mean) if abs(p) > tol_kpa]
+    if over:
+        return (f"the chambers are not vented ({', '.join(over)}; vented is within {tol_kpa:g} kPa of 0): "
+                "vent the rig first (mannequin vent)")
+    if active and (np.abs(setpoint) > tol_kpa).any():
+        held = ", ".join(f"{n} {p:.2f}" for n, p in zip(names, setpoint))
+        return f"the bridge holds a setpoint ({held} kPa): vent the rig first (mannequin vent)"
+    return None
+
+
+def _current_job(session, keys):
+    """The optimizer's current job (None: no optimizer, or it knows no job); raises if it does not answer."""
+    from shared import messages as m
+    from shared.session import ServiceAbsent, query_until_routed, services_present
+
+    try:
+        r = query_until_routed(session, keys.optimizer_jobs, m.encode(m.JobStatusQuery()), timeout_s=JOB_QUERY_S,
+                               present=lambda: "optimizer" in services_present(session, keys, 1.0))
+    except ServiceAbsent:
+        return None
+    if r is None or r.ok is None:
+        raise RigNotVented(f"the optimizer is present but did not say within {JOB_QUERY_S:g} s whether a job runs")
+    reply = m.decode(r.ok.payload.to_bytes(), m.JobReply)
+    return reply.job if reply.ok else None
+
+
+def _states(inbox: queue.Queue) -> list:
+    from shared import messages as m
+    from shared.errors import PayloadError
+
+    out = []
+    while True:
+        try:
+            payload = inbox.get_nowait()
+        except queue.Empty:
+            return out
+        try:
+            out.append(m.decode(payload, m.BridgeState))
+        except PayloadError:
+            continue
+
+
 def _scan_from_service(rig: RigConfig, args) -> np.ndarray:
     from shared.keys import Keys
     from shared.session import ServiceSession, zenoh_config_from_args
 
     from .client import capture
 
-    session = ServiceSession("scanner-calibrate", Keys(rig.name), zenoh_config_from_args(args, rig))
-    try:
-        reply = capture(session.session, session.keys, n_frames=args.frames, timeout_s=args.timeout,
+    keys = Keys(rig.name)
+    inbox: queue.Queue[bytes] = queue.Queue()  # the callback only enqueues; decoding happens here
+    with ServiceSession("scanner-calibrate", keys, zenoh_config_from_args(args, rig)) as session:
+        session.track(session.session.declare_subscriber(keys.bridge_state,
+                                                         lambda s: inbox.put(s.payload.to_bytes())))
+        job = _current_job(session.session, keys)
+        states: list = []
+        first_by = time.monotonic() + STATE_WAIT_S
+        window_end = None
+        while time.monotonic() < (window_end or first_by):
+            states += _states(inbox)
+            if states and window_end is None:
+                window_end = time.monotonic() + STATE_WINDOW_S
+            time.sleep(0.02)
+        if not states:
+            raise RigNotVented(f"no bridge state on {keys.bridge_state} within {STATE_WAIT_S:g} s, so nothing says "
+                               "the rig is vented: start the bridge (mannequin up), or scan the vented rig to a "
+                               "file and pass --scan FILE")
+        if why := not_vented(states, job, rig.chamber_names):
+            raise RigNotVented(f"refused: {why}")
+        reply = capture(session.session, keys, n_frames=args.frames, timeout_s=args.timeout,
                         requester="scanner-calibrate")
-    finally:
-        session.close()
+        if why := not_vented(states[-1:] + _states(inbox), None, rig.chamber_names):  # a job could start meanwhile
+            raise RigNotVented(f"refused: the rig moved during the capture: {why}")
     if not reply.ok or reply.frame is None:
         raise MannequinError(f"the scanner refused the capture: {reply.reason}")
     pts = reply.frame.points_np().astype(np.float64)
@@ -161,8 +259,11 @@ def build_parser() -> argparse.ArgumentParser:
     p = _Parser(prog="mannequin scanner-calibrate", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
-    p.add_argument("--scan", metavar="FILE", help="a zero-pressure scan in the scanner frame (PLY/PCD, metres); "
-                                                   "default: one capture from the running scanner service")
+    p.add_argument("--scan", metavar="FILE", help="a zero-pressure scan in the scanner frame (PLY/PCD, metres), taken "
+                                                   "as it is (no rig to ask whether it was vented); default: one "
+                                                   "capture from the running scanner service, refused unless the "
+                                                   f"bridge reads every chamber within {VENTED_TOL_KPA:g} kPa of 0 "
+                                                   "and no job runs")
     p.add_argument("--write", action="store_true", help="write the result into the rig file (keeps a .bak copy)")
     p.add_argument("--frames", type=count(1, 64), default=3, help="frames fused for the capture (1..64, default 3)")
     p.add_argument("--timeout", type=number(0.0, CAPTURE_TIMEOUT_MAX_S, above=True, what="seconds"), default=10.0,
@@ -187,6 +288,7 @@ def main(argv: list[str] | None = None) -> int:
             raise MannequinError(f"cannot read the core mesh {core}: {exc}") from None
         if args.scan:
             pts = _scan_from_file(args.scan)
+            print(f"{args.scan}: taken as a zero-pressure scan (a file: no rig to ask whether it was vented)")
         else:
             try:
                 pts = _scan_from_service(rig, args)

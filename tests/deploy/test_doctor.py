@@ -51,13 +51,38 @@ def _wait_for_clouds(rig, endpoint: str, n: int, timeout_s: float) -> None:
         sub.undeclare()
 
 
+def _hold_pressure(rig, endpoint: str, kpa: list[float], timeout_s: float) -> None:
+    """Ask the stack's bridge for ``kpa`` and wait until it measures at least half of it in every chamber set."""
+    import zenoh
+
+    from shared import messages as m
+    from shared.keys import Keys
+    from shared.session import make_zenoh_config, open_session, query_until_routed
+    from tests.support import wait_until
+
+    keys = Keys(rig.name)
+    with open_session(make_zenoh_config(mode="client", connect=[endpoint], listen=[])) as z:
+        sub = z.declare_subscriber(keys.bridge_state, zenoh.handlers.RingChannel(1))
+        r = query_until_routed(z, keys.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=kpa, source="test")),
+                               timeout_s=20)
+        assert r is not None and m.decode(r.ok.payload.to_bytes(), m.SetpointReply).accepted
+
+        def there():
+            s = sub.try_recv()
+            return s is not None and all(p >= k / 2 for p, k in zip(m.decode(s.payload.to_bytes(),
+                                                                              m.BridgeState).measured_kpa, kpa))
+        wait_until(there, timeout_s, f"the bridge to measure {kpa} kPa")
+        sub.undeclare()
+
+
 def _doctor(*args, timeout=120):
     return subprocess.run(mannequin("doctor", *args), cwd=ROOT, capture_output=True, text=True, timeout=timeout)
 
 
 def test_every_check_passes_on_the_virtual_rig(tmp_path):
     """Doctor and scanner-calibrate each open a fresh peer session and query at once (the capture used to
-    come back unanswered when the session had no route to the scanner yet)."""
+    come back unanswered when the session had no route to the scanner yet). With the chambers then held
+    at [2, 2, 0, 0] kPa, scanner-calibrate refuses to take its zero-pressure scan."""
     rig_path = _rig_copy(tmp_path, f"doctor{os.getpid()}")
     rig = load_rig(rig_path)
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
@@ -72,8 +97,16 @@ def test_every_check_passes_on_the_virtual_rig(tmp_path):
         cal = subprocess.run(mannequin("scanner-calibrate", "--rig", str(rig_path), "--connect", endpoint,
                                        "--frames", "1", "--timeout", "20"),
                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        _hold_pressure(rig, endpoint, [2.0, 2.0, 0.0, 0.0], 60)
+        held = subprocess.run(mannequin("scanner-calibrate", "--rig", str(rig_path), "--connect", endpoint,
+                                        "--frames", "1", "--timeout", "20"),
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
     finally:
         stack.stop()
+    assert held.returncode == 1 and held.stdout == "", held.stdout + held.stderr
+    (line,) = held.stderr.strip().splitlines()
+    assert "refused: the chambers are not vented (chest" in line and "upper_waist" in line, line
+    assert "lower_waist" not in line and "mannequin vent" in line, line
     print(cal.stdout, cal.stderr)
     assert cal.returncode == 0, cal.stdout + cal.stderr
     change = re.search(r"change from the rig file's extrinsic: ([\d.]+) deg, ([\d.]+) mm", cal.stdout)

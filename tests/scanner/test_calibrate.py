@@ -63,6 +63,7 @@ def test_the_command_prints_the_extrinsic_to_use(rig_scan, tmp_path, capsys):
     assert main(base) == 0
     out = capsys.readouterr().out
     assert "change from the rig file's extrinsic: 2.5" in out and "[scanner]\nextrinsic = [" in out
+    assert "taken as a zero-pressure scan (a file: no rig to ask whether it was vented)" in out
     block = out.split("extrinsic = [\n", 1)[1].split("\n]", 1)[0]
     got = np.array([[float(x) for x in line.strip(" [],").split(",")] for line in block.splitlines()])
     err_deg, err_mm = pose_delta(invert_transform(truth) @ got)
@@ -82,3 +83,31 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path, capsys):
     assert len(err) == 1 and "at least 500" in err[0]
     assert main(["--scan", str(tmp_path / "missing.ply")]) == 2
     assert len(capsys.readouterr().err.strip().splitlines()) == 1
+
+
+def _state(measured, setpoint=(0.0, 0.0, 0.0, 0.0), mode="inactive"):
+    from shared import messages as m
+
+    return m.BridgeState(seq=0, stamp_ns=1, mono_ns=1, mode=mode, measured_kpa=list(measured),
+                         setpoint_kpa=list(setpoint), duty=[0.0] * len(measured))
+
+
+def test_only_a_vented_rig_without_a_job_counts_as_vented():
+    from scanner_service.calibrate import VENTED_TOL_KPA, not_vented
+    from shared import messages as m
+
+    names = ["chest", "upper_waist", "lower_waist", "belly"]
+    noisy = [_state([0.1, -0.2, 0.25, 0.0]), _state([-0.1, 0.2, 0.2, 0.05])]  # within the tolerance on average
+    assert not_vented(noisy, None, names) is None
+    held = [_state([2.0, 2.01, 0.0, 0.0], [2.0, 2.0, 0.0, 0.0], "active")] * 3
+    why = not_vented(held, None, names)
+    assert why and "chest 2.00 kPa" in why and "upper_waist 2.01 kPa" in why and "lower_waist" not in why
+    assert f"within {VENTED_TOL_KPA:g} kPa" in why and "mannequin vent" in why
+    # zero pressure, but a setpoint on its way up, or a job that will move the rig
+    rising = [_state([0.0] * 4, [2.0, 2.0, 0.0, 0.0], "active")]
+    assert "holds a setpoint (chest 2.00" in not_vented(rising, None, names)
+    job = m.JobStatus(job_id="j7", state="running")
+    assert "job j7 is running" in not_vented(noisy, job, names)
+    assert not_vented(noisy, m.JobStatus(job_id="j6", state="done"), names) is None
+    assert "no bridge state" in not_vented([], None, names)
+
