@@ -22,7 +22,7 @@ from mcap.writer import CompressionType, Writer
 
 from deploy.foxglove_view import object_schema, point_cloud
 from deploy.recording import LIVELINESS_ENCODING, MESSAGE_ENCODING, PROFILE, McapRecorder, Record, message_types, \
-    read_records, schema_name
+    read_records, recorded_rig, schema_name
 from shared import messages as m
 from shared.errors import MannequinError, PayloadError
 from shared.keys import Keys
@@ -111,7 +111,7 @@ def export(src: str | Path, dst: str | Path, keys_for=Keys) -> tuple[int, int]:
     records = list(read_records(src))
     if not records:
         raise MannequinError(f"{src}: holds no messages")
-    rig = _rig_of(records)
+    rig = recorded_rig(records)
     with open(dst, "wb") as f:
         rec = McapRecorder(f, keys_for(rig), foxglove=True)
         for r, _schema in records:
@@ -119,15 +119,6 @@ def export(src: str | Path, dst: str | Path, keys_for=Keys) -> tuple[int, int]:
                 rec.add(r)
         rec.finish()
     return rec.count, rec.foxglove.count
-
-
-def _rig_of(records) -> str:
-    """The rig name from the recorded keys (``mannequin/<rig>/...``)."""
-    for r, _ in records:
-        parts = r.key.split("/")
-        if len(parts) > 2 and parts[0] == "mannequin":
-            return parts[1]
-    return "sim"
 
 
 def export_main(argv: list[str] | None = None) -> int:

@@ -5,6 +5,9 @@ travelled), and the schema named after our message type (``mannequin.BridgeState
 JSON schema of it as the schema data). Liveliness changes (``health/<service>``) are recorded too, on
 channels with message encoding ``zenoh-liveliness``, so a replay shows the same services coming and
 going. Log time is when the recorder received a message; replay reproduces those gaps (``--speed``).
+Replay republishes on the recorded rig's keys (``--as-rig`` moves them to another rig's) and refuses
+while that rig is live (a health token of a service other than an observer: ``OBSERVERS``), since its
+recorded bridge state and skin would mix with the rig's own; ``--onto-live-rig`` overrides.
 With ``--foxglove`` every known message is also written in a form Foxglove decodes, on ``/foxglove/<key>``
 (``deploy.foxglove_export``); replay ignores those channels.
 """
@@ -30,14 +33,18 @@ from shared import messages as m
 from shared.cli import count, number, unwritable
 from shared.config import load_rig
 from shared.errors import MannequinError
-from shared.keys import Keys
-from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
+from shared.keys import PREFIX as KEY_PREFIX, Keys
+from shared.session import ServiceSession, add_zenoh_arguments, services_present, zenoh_config_from_args
 from shared.lifecycle import stop_on_signals
 
 MESSAGE_ENCODING = "msgpack"
 LIVELINESS_ENCODING = "zenoh-liveliness"
 SCHEMA_PREFIX = "mannequin."
 PROFILE = "mannequin"
+# Tokens that do not make a rig live: tools that only watch it (a replay is watched with them) and the
+# replay itself. Any other token (a service, the launcher, a client of a job) does.
+OBSERVERS = ("record", "monitor", "status", "replay")
+LIVE_CHECK_S = 1.5  # how long replay listens for the destination rig's health tokens
 
 
 def message_types(keys: Keys) -> dict[str, Any]:
@@ -137,6 +144,20 @@ def read_records(path: str | Path) -> Iterator[tuple[Record, str]]:
             raise MannequinError(f"{path}: not a readable MCAP recording: {exc}") from None
 
 
+def rig_of_key(key: str) -> str | None:
+    """The rig name in a key of ours (``mannequin/<rig>/...``), or None."""
+    parts = key.split("/")
+    return parts[1] if len(parts) > 2 and parts[0] == KEY_PREFIX else None
+
+
+def recorded_rig(records) -> str:
+    """The rig whose keys a recording holds (the first of ours met), ``sim`` if none."""
+    for r, _ in records:
+        if (rig := rig_of_key(r.key)) is not None:
+            return rig
+    return "sim"
+
+
 def _rekey(key: str, src: Keys, dst: Keys | None) -> str:
     if dst is None or not key.startswith(src.root + "/"):
         return key
@@ -217,15 +238,31 @@ def _replay_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin replay", description="Republish an MCAP recording with its "
                                                                      "original timing.")
     p.add_argument("recording", metavar="IN.mcap", help="a recording of mannequin record")
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml): its Zenoh settings")
+    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml): its Zenoh settings "
+                                                 "(the keys are the recorded rig's)")
     p.add_argument("--speed", type=number(0.0, 1000.0), default=1.0,
                    help="time factor (2: twice as fast; 0: as fast as possible)")
     p.add_argument("--as-rig", metavar="NAME", help="republish under the keys of rig NAME instead of the recorded rig")
     p.add_argument("--wait-subscribers", type=number(0.0, 3600.0), default=0.0, metavar="S",
                    help="wait up to S seconds until every recorded key has a subscriber before starting")
     p.add_argument("--no-liveliness", action="store_true", help="do not re-declare the recorded health tokens")
+    p.add_argument("--onto-live-rig", action="store_true",
+                   help="republish even while the rig whose keys it uses is live (its services present): its "
+                        "recorded bridge state, skin and health then mix with the rig's own; without this flag "
+                        "replay refuses (exit 1)")
     add_zenoh_arguments(p)
     return p
+
+
+def _live_rigs(session, records, src: Keys, dst: Keys | None) -> str:
+    """Which rigs the replay would publish on are live, and whose tokens say so ("" when none is)."""
+    rigs = sorted({r for rec, _ in records if (r := rig_of_key(_rekey(rec.key, src, dst))) is not None})
+    live = []
+    for name in rigs:
+        present = [n for n in services_present(session, Keys(name), LIVE_CHECK_S) if n not in OBSERVERS]
+        if present:
+            live.append(f"rig {name!r} is live (health tokens of {', '.join(present)})")
+    return "; ".join(live)
 
 
 def replay_main(argv: list[str] | None = None) -> int:
@@ -243,8 +280,6 @@ def replay_main(argv: list[str] | None = None) -> int:
     stop = stop_on_signals()
     try:
         rig = load_rig(args.rig)
-        src_keys = Keys(rig.name)
-        dst_keys = Keys(args.as_rig) if args.as_rig else None
         try:
             records = list(read_records(args.recording))
         except MannequinError as exc:
@@ -253,8 +288,14 @@ def replay_main(argv: list[str] | None = None) -> int:
         if not records:
             print(f"{prog}: IN.mcap {args.recording}: holds no messages", file=sys.stderr)
             return 2
+        src_keys = Keys(recorded_rig(records))
+        dst_keys = Keys(args.as_rig) if args.as_rig else None
         data_keys = sorted({r.key for r, _ in records if r.encoding != LIVELINESS_ENCODING})
         with ServiceSession("replay", dst_keys or src_keys, zenoh_config_from_args(args, rig)) as s:
+            if not args.onto_live_rig and (why := _live_rigs(s.session, records, src_keys, dst_keys)):
+                print(f"{prog}: refused: {why}; replay under another rig's keys (--as-rig NAME) or pass "
+                      "--onto-live-rig to replay onto it anyway", file=sys.stderr)
+                return 1
             pubs = {k: s.track(s.session.declare_publisher(_rekey(k, src_keys, dst_keys),
                                                            congestion_control=zenoh.CongestionControl.BLOCK))
                     for k in data_keys}

@@ -135,3 +135,38 @@ def test_as_rig_moves_only_keys_of_the_recorded_rig():
     assert _rekey(KEYS.health("sim"), KEYS, lab) == lab.health("sim")
     assert _rekey(Keys("other").bridge_state, KEYS, lab) == Keys("other").bridge_state
     assert _rekey(KEYS.bridge_state, KEYS, None) == KEYS.bridge_state
+
+
+def test_replay_refuses_a_live_rig_unless_told(router, tmp_path):
+    """A bridge's token on the router makes rig sim live: replay publishes nothing and names the flag; with
+    --onto-live-rig it republishes; observers (a monitor) do not make a rig live."""
+    from deploy.recording import McapRecorder, Record
+
+    sent = stream()
+    rec_path = tmp_path / "rec.mcap"
+    with open(rec_path, "wb") as f:
+        rec = McapRecorder(f, KEYS)
+        for i, (key, payload, _) in enumerate(sent):
+            rec.add(Record(key, payload, 1_000_000 + i * 1000))
+        rec.add(Record(KEYS.health("bridge"), b"put", 999_000, encoding=LIVELINESS_ENCODING))
+        rec.finish()
+    conf = make_zenoh_config(mode="client", connect=[router], listen=[])
+    got = []
+    with ServiceSession("monitor", KEYS, conf) as watcher:
+        watcher.track(watcher.session.declare_subscriber(KEYS.all, lambda s: got.append(str(s.key_expr))))
+        argv = mannequin("replay", str(rec_path), "--connect", router, "--mode", "client", "--speed", "0")
+        with ServiceSession("bridge", KEYS, conf):
+            refused = Proc(argv, "replay-live", tmp_path)
+            assert refused.popen.wait(60) == 1, refused.output
+            refused.stop()
+            (line,) = [x for x in refused.output.splitlines() if x.strip()]
+            assert "refused: rig 'sim' is live (health tokens of bridge)" in line and "--onto-live-rig" in line, line
+            assert got == []  # nothing went out on the rig's keys
+            forced = Proc(argv + ["--onto-live-rig"], "replay-forced", tmp_path)
+            assert forced.popen.wait(60) == 0, forced.output
+            forced.stop()
+            wait_until(lambda: len(got) >= len(sent), 20, "the forced replay's messages")
+        # only the monitor is left: an observer, so the rig is not live
+        quiet = Proc(argv, "replay-quiet", tmp_path)
+        assert quiet.popen.wait(60) == 0, quiet.output
+        quiet.stop()
