@@ -149,7 +149,8 @@ def solve_main(argv: list[str] | None = None) -> int:
     try:
         path = write_report(out, res, job_id=Path(out).name, wall_s=wall_s, state=state,
                             chamber_names=rig.chamber_names, extra=extra, figures=not args.no_figures,
-                            best_reachable_mm=None if reach is None else reach.mean_err_mm)
+                            best_reachable_mm=None if reach is None else reach.mean_err_mm,
+                            limits_kpa=(rig.min_kpa(), rig.max_kpa()))
         registration = write_registration(out, loaded)  # the transform and the landmarks, beside result.json
     except OSError as exc:
         print(f"mannequin solve: error: cannot write the report to {out}: {exc}", file=sys.stderr)

@@ -213,7 +213,7 @@ class Job:
                 reason=msg.bounded_text(reason), rest=msg.bounded_text(out.rest), best_reachable_mm=best_mm)
             write_report(self.run_folder.path, res, job_id=self.spec.job_id, wall_s=wall_s, state=state,
                          chamber_names=self.rig.chamber_names, extra=extra | {"reason": reason}, figures=self.figures,
-                         best_reachable_mm=best_mm)
+                         best_reachable_mm=best_mm, limits_kpa=(self.rig.min_kpa(), self.rig.max_kpa()))
         else:
             self.result = empty_result(self.spec.job_id, state=state, solver=self.spec.solver, wall_s=wall_s,
                                        run_dir=run_dir, reason=reason, rest=out.rest)

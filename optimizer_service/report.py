@@ -62,10 +62,11 @@ def result_dict(res: SolveResult, *, job_id: str, wall_s: float, run_dir: str = 
 
 def write_report(out_dir: Path, res: SolveResult, *, job_id: str, wall_s: float, state: str = "done",
                  chamber_names=(), extra: dict | None = None, figures: bool = True,
-                 best_reachable_mm: float | None = None) -> Path:
+                 best_reachable_mm: float | None = None, limits_kpa=None) -> Path:
     """Write DIR/result.json (and the PNGs); returns the path of result.json.
 
-    ``best_reachable_mm`` (``mannequin reach``) is drawn as a line on the convergence picture.
+    ``best_reachable_mm`` (``mannequin reach``) is drawn as a line on the convergence picture, the
+    chambers' ``limits_kpa`` (min, max arrays) on the pressure picture.
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -74,18 +75,43 @@ def write_report(out_dir: Path, res: SolveResult, *, job_id: str, wall_s: float,
     path = out_dir / "result.json"
     path.write_text(json.dumps(data, indent=1) + "\n")
     if figures:
-        write_figures(out_dir, res, chamber_names, best_reachable_mm)
+        write_figures(out_dir, res, chamber_names, best_reachable_mm, limits_kpa)
     return path
 
 
-def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reachable_mm: float | None = None) -> list[Path]:
-    """error_map.png (final surface coloured by error, mm), convergence.png, pressures.png."""
+ZERO_KPA = 1e-9  # an actuation with every pressure within this of 0 is the zero-pressure (rest) shape
+
+
+def _plural(n: int, word: str) -> str:
+    return f"{n} {word}" + ("" if n == 1 else "s")
+
+
+def zero_pressure_record(res: SolveResult):
+    """The first actuation of the solve at zero pressure (the rest shape to compare against), or None."""
+    return next((h for h in res.history if float(np.max(np.abs(h.a_kpa))) <= ZERO_KPA), None)
+
+
+def _pyplot():
+    """pyplot on the Agg backend (files only, no display needed)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    paths = []
+    return plt
+
+
+def _integer_actuations(ax, n: int) -> None:
+    """x from actuation 1 to n with integer ticks only (one actuation: the single tick 1)."""
+    from matplotlib.ticker import MaxNLocator
+
+    ax.set_xlim(0.5, n + 0.5)
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))
+
+
+def error_map_figure(res: SolveResult):
+    """The final surface's samples coloured by their distance to the target (mm)."""
+    plt = _pyplot()
     pts = (res.best or res.history[-1]).obs.points_m
     ev = res.evaluation
     m = ev.mask
@@ -102,65 +128,124 @@ def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reacha
     if (~m).any():
         ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
-    paths.append(out_dir / "error_map.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    return fig
 
-    n = np.arange(1, len(res.history) + 1)
-    from matplotlib.ticker import MaxNLocator
 
-    fig, ax1 = plt.subplots(figsize=(6.8, 4.0))
+def convergence_figure(res: SolveResult, best_reachable_mm: float | None = None):
+    """Mean error per actuation against the zero-pressure shape and the best reachable; D small below.
+
+    The legend sits below the plots, never on a line; the cost D, which the solver minimises, has a
+    small panel of its own so that the mean error in mm is what the eye meets first.
+    """
+    plt = _pyplot()
+    n_act = len(res.history)
+    n = np.arange(1, n_act + 1)
+    fig, (ax1, ax2) = plt.subplots(2, 1, sharex=True, figsize=(6.8, 5.0), layout="constrained",
+                                   gridspec_kw={"height_ratios": [3, 1]})
     mean = [h.mean_err_mm for h in res.history]
-    lines = ax1.plot(n, mean, "o-", ms=3, color="tab:blue", label="mean error (mm)")
+    lines = ax1.plot(n, mean, "o-", ms=4, color="tab:blue", label="mean error of each actuation")
     best = np.minimum.accumulate(mean)
-    lines += ax1.plot(n, best, "-", lw=2.2, alpha=0.35, color="tab:blue", label="best so far (mm)")
+    lines += ax1.plot(n, best, "-", lw=2.6, alpha=0.35, color="tab:blue", label="best so far")
+    tops = [max(mean)]
+    zero = zero_pressure_record(res)
+    if zero is not None:
+        lines.append(ax1.axhline(zero.mean_err_mm, color="dimgrey", ls=":", lw=1.4,
+                                 label=f"at zero pressure: {zero.mean_err_mm:.2f} mm"))
+        tops.append(zero.mean_err_mm)
     if best_reachable_mm is not None:
         lines.append(ax1.axhline(best_reachable_mm, color="tab:green", ls="--",
-                                 label=f"best reachable {best_reachable_mm:.2f} mm (mannequin reach)"))
-    ax1.set_xlabel("actuation")
-    ax1.set_ylabel("mean error (mm)")
-    ax1.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax1.set_ylim(bottom=0)
-    ax2 = ax1.twinx()
-    lines += ax2.plot(n, [h.D for h in res.history], "s:", ms=3, color="tab:orange", label="D (mm², right)")
-    ax2.set_yscale("log")
-    ax2.set_ylabel("D (mm², log scale)")
-    from matplotlib.ticker import LogLocator, ScalarFormatter
-
-    ax2.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
-    ax2.yaxis.set_major_formatter(ScalarFormatter())
+                                 label=f"best reachable: {best_reachable_mm:.2f} mm (mannequin reach)"))
+        tops.append(best_reachable_mm)
     for kind, marker in (("broyden", "^"), ("line", "v"), ("probe", "x")):
         sel = [i for i, h in enumerate(res.history) if h.kind == kind]
         if sel:
-            lines += ax1.plot(n[sel], [mean[i] for i in sel], marker, ms=6, mfc="none", color="k", ls="",
+            lines += ax1.plot(n[sel], [mean[i] for i in sel], marker, ms=7, mfc="none", color="k", ls="",
                               label=f"{kind} actuation")
-    moved = [i for i in range(1, len(res.history))
+    moved = [i for i in range(1, n_act)
              if not np.allclose(res.history[i].pose, res.history[i - 1].pose, atol=1e-6)]
     for j, i in enumerate(moved):
         line = ax1.axvline(n[i], color="grey", lw=0.7, ls="-.", label="pose re-estimated" if j == 0 else None)
         if j == 0:
             lines.append(line)
-    ax1.legend(handles=lines, loc="upper right", fontsize=7)
-    ax1.set_title(f"{res.solver}: {res.actuations} actuations, {res.steps} steps"
+    ax1.set_ylabel("mean error (mm)")
+    ax1.set_ylim(0, 1.12 * max(tops))
+    ax1.grid(axis="y", color="0.92")
+    from matplotlib.ticker import LogLocator, NullFormatter, ScalarFormatter
+
+    ax2.semilogy(n, [h.D for h in res.history], "s-", ms=3, lw=0.8, color="0.45")
+    ax2.yaxis.set_major_locator(LogLocator(base=10, subs=(1.0, 2.0, 5.0)))
+    ax2.yaxis.set_major_formatter(ScalarFormatter())  # 2000, 5000, not 2×10³
+    ax2.yaxis.set_minor_formatter(NullFormatter())
+    ax2.set_ylabel("cost D (mm²)", fontsize=8)
+    ax2.tick_params(labelsize=7)
+    ax2.set_xlabel("actuation")
+    _integer_actuations(ax2, n_act)
+    fig.legend(handles=lines, loc="outside lower center", ncol=2, fontsize=7, frameon=False)
+    ax1.set_title(f"{res.solver}: {_plural(res.actuations, 'actuation')}, {_plural(res.steps, 'step')}"
                   + (f" ({res.broyden_steps} Broyden)" if res.broyden_steps else ""))
-    fig.tight_layout()
+    return fig
+
+
+def _limit_lines(ax, lo, hi, names, colours) -> list:
+    """One dashed line per distinct limit value, in the chamber's colour if it is that chamber's alone."""
+    handles = []
+    for kind, values in (("max", hi), ("min", lo)):
+        for value in sorted(set(float(v) for v in values), reverse=True):
+            who = [i for i, v in enumerate(values) if float(v) == value]
+            colour = colours[who[0]] if len(who) == 1 else "0.25"
+            label = ("all chambers" if len(who) == len(names) else ", ".join(names[i] for i in who))
+            handles.append(ax.axhline(value, color=colour, ls="--", lw=1.0, alpha=0.8,
+                                      label=f"{kind} {value:g} kPa ({label})"))
+    return handles
+
+
+def pressures_figure(res: SolveResult, chamber_names=(), limits_kpa=None):
+    """Each chamber's pressure per actuation, between its limits (``limits_kpa``: min and max arrays)."""
+    plt = _pyplot()
+    n = np.arange(1, len(res.history) + 1)
+    a = np.array([h.a_kpa for h in res.history])
+    steps = np.array([h.step for h in res.history])
+    fig, ax = plt.subplots(figsize=(6.8, 4.2), layout="constrained")
+    names = list(chamber_names) or [f"chamber {i}" for i in range(a.shape[1])]
+    handles = []
+    for i in range(a.shape[1]):
+        handles += ax.plot(n, a[:, i], ".-", label=names[i])
+    if limits_kpa is not None:
+        lo, hi = (np.asarray(x, dtype=np.float64) for x in limits_kpa)
+        handles += _limit_lines(ax, lo, hi, names, [h.get_color() for h in handles])
+        span = float(hi.max() - lo.min())
+        ax.set_ylim(float(lo.min()) - 0.05 * span, float(hi.max()) + 0.05 * span)
+    for s in np.flatnonzero(np.diff(steps)) + 1:
+        ax.axvline(n[s] - 0.5, color="lightgrey", lw=0.6, zorder=0)
+    ax.set_xlabel("actuation (grey lines: a new step begins)")
+    _integer_actuations(ax, len(n))
+    ax.set_ylabel("pressure (kPa)")
+    ax.set_title("chamber pressures per actuation" + (", between their limits (dashed)" if limits_kpa is not None
+                                                      else ""), fontsize=10)
+    fig.legend(handles=handles, loc="outside right upper", fontsize=7, frameon=False)
+    return fig
+
+
+def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reachable_mm: float | None = None,
+                  limits_kpa=None) -> list[Path]:
+    """error_map.png (final surface coloured by error, mm), convergence.png, pressures.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    paths = []
+    fig = error_map_figure(res)
+    paths.append(out_dir / "error_map.png")
+    fig.savefig(paths[-1], dpi=110)
+    plt.close(fig)
+
+    fig = convergence_figure(res, best_reachable_mm)
     paths.append(out_dir / "convergence.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
 
-    a = np.array([h.a_kpa for h in res.history])
-    steps = np.array([h.step for h in res.history])
-    fig, ax = plt.subplots(figsize=(6.4, 3.8))
-    names = list(chamber_names) or [f"chamber {i}" for i in range(a.shape[1])]
-    for i in range(a.shape[1]):
-        ax.plot(n, a[:, i], ".-", label=names[i])
-    for s in np.flatnonzero(np.diff(steps)) + 1:
-        ax.axvline(n[s] - 0.5, color="lightgrey", lw=0.6, zorder=0)
-    ax.set_xlabel("actuation (grey lines: a new step begins)")
-    ax.xaxis.set_major_locator(MaxNLocator(integer=True))
-    ax.set_ylabel("pressure (kPa)")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
+    fig = pressures_figure(res, chamber_names, limits_kpa)
     paths.append(out_dir / "pressures.png")
     fig.savefig(paths[-1], dpi=110)
     plt.close(fig)
