@@ -176,8 +176,11 @@ def write_reach(out: Path, res: ReachResult, rig: RigConfig, target_name: str, f
     return path
 
 
-def reach_figure(path: Path, res: ReachResult, rig: RigConfig, target_name: str) -> Path:
-    """Error colour map of the best reachable shape with the out-of-reach zones outlined."""
+def reach_figure_of(res: ReachResult, rig: RigConfig, target_name: str):
+    """Error colour map of the best reachable shape with the out-of-reach zones outlined (a Figure).
+
+    The title is the figure's, above the map and its colour bar together, so it never runs under the bar.
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -188,7 +191,7 @@ def reach_figure(path: Path, res: ReachResult, rig: RigConfig, target_name: str)
     m = ev.mask
     nu, nv = rig.roi.sample_grid
     xy_mm = res.points_m[:, :2] * MM_PER_M
-    fig, ax = plt.subplots(figsize=(6.0, 6.0))
+    fig, ax = plt.subplots(figsize=(6.0, 6.6), layout="constrained")
     sc = ax.scatter(xy_mm[m, 0], xy_mm[m, 1], c=ev.err_m[m] * MM_PER_M, cmap="viridis", s=34, marker="s")
     ax.scatter(xy_mm[~m, 0], xy_mm[~m, 1], c="lightgrey", s=8, marker="x")
     fig.colorbar(sc, ax=ax, label="distance to the target (mm)")
@@ -205,14 +208,21 @@ def reach_figure(path: Path, res: ReachResult, rig: RigConfig, target_name: str)
             ax.contour(gx, gy, sel, levels=[0.5], colors=colour, linestyles=ls, linewidths=1.6)
         handles.append(Line2D([], [], color=colour, ls=ls,
                               label=f"{label}: {100 * z['share']:.0f} %, gap mean {z['gap_mean_mm']:.1f} mm"))
-    ax.legend(handles=handles, loc="lower center", bbox_to_anchor=(0.5, -0.32), fontsize=7, frameon=False)
+    fig.legend(handles=handles, loc="outside lower center", fontsize=7, frameon=False)
     ax.set_xlabel("x (mm, body's left →)")
     ax.set_ylabel("y (mm, up)")
     ax.set_aspect("equal")
     a = ", ".join(f"{n} {x:.1f}" for n, x in zip(rig.chamber_names, res.a_kpa))
-    ax.set_title(f"{target_name}: best reachable mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm\n"
+    fig.suptitle(f"{target_name}: best reachable mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm\n"
                  f"pose {res.pose_mode}{' (bound hit)' if res.pose_bound_hit else ''}; {a} kPa", fontsize=9)
-    fig.tight_layout()
+    return fig
+
+
+def reach_figure(path: Path, res: ReachResult, rig: RigConfig, target_name: str) -> Path:
+    """Write :func:`reach_figure_of` to ``path`` (PNG)."""
+    import matplotlib.pyplot as plt
+
+    fig = reach_figure_of(res, rig, target_name)
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

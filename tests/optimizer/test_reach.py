@@ -37,9 +37,14 @@ def coarse(tmp_path_factory):
     return rig, path, target, folder
 
 
-def test_reach_finds_the_pressures_of_the_models_own_skin_and_says_where_the_rest_lies(coarse):
+@pytest.fixture(scope="module")
+def fixed_reach(coarse):
     rig, _, target, _ = coarse
-    res = best_reachable(rig, target, pose_mode="fixed")
+    return best_reachable(rig, target, pose_mode="fixed")
+
+
+def test_reach_finds_the_pressures_of_the_models_own_skin_and_says_where_the_rest_lies(fixed_reach):
+    res = fixed_reach
     assert np.abs(res.a_kpa - A_TRUE).max() < 0.2, res.a_kpa
     assert res.mean_err_mm < 0.3 and res.pose_mode == "fixed" and not res.pose_bound_hit
     assert {s["start"] for s in res.starts} >= {"zero", "mid-range", "random 1", "random 2"}
@@ -49,6 +54,27 @@ def test_reach_finds_the_pressures_of_the_models_own_skin_and_says_where_the_res
     assert z["beyond_full_inflation"]["share"] == 0.0
     assert z["inside_core_at_rest"]["share"] <= 0.05
     assert z["reachable"]["samples"] >= 0.9 * int(res.evaluation.mask.sum())
+
+
+def test_the_pictures_title_and_legend_keep_clear_of_the_map_and_its_colour_bar(coarse, fixed_reach):
+    import matplotlib.pyplot as plt
+
+    from optimizer_service.reach import reach_figure_of
+
+    fig = reach_figure_of(fixed_reach, coarse[0], "own_skin")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    title = fig.get_suptitle()
+    assert title.startswith("own_skin: best reachable mean")
+    (title_text,) = [t for t in fig.texts if t.get_text() == title]  # the figure's title is one of its texts
+    title_box = title_text.get_window_extent(renderer)
+    (legend,) = fig.legends
+    legend_box = legend.get_window_extent(renderer)
+    for ax in fig.axes:  # the map and the colour bar, with their tick labels
+        box = ax.get_tightbbox(renderer)
+        assert not box.overlaps(title_box), (ax, box, title_box)
+        assert not box.overlaps(legend_box), (ax, box, legend_box)
+    plt.close(fig)
 
 
 def test_reach_cli_writes_json_and_picture_and_refuses_bad_arguments(coarse, tmp_path, capsys):
