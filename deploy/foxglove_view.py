@@ -24,9 +24,10 @@ _XYZ = [PackedElementField(name=n, offset=4 * i, type=PackedElementFieldNumericT
 _IDENTITY = Pose(position=Vector3(x=0.0, y=0.0, z=0.0), orientation=Quaternion(x=0.0, y=0.0, z=0.0, w=1.0))
 
 
-def point_cloud(frame: m.CloudFrame) -> PointCloud:
-    """A CloudFrame as foxglove.PointCloud (float32 xyz, packed, 12-byte stride)."""
-    pts = frame.points_np()
+def point_cloud(frame: m.CloudFrame, points=None) -> PointCloud:
+    """A CloudFrame as foxglove.PointCloud (float32 xyz, packed, 12-byte stride); ``points`` instead of the
+    frame's own (a thinned copy of them)."""
+    pts = frame.points_np() if points is None else points
     return PointCloud(timestamp=Timestamp(sec=frame.stamp_ns // 1_000_000_000, nsec=frame.stamp_ns % 1_000_000_000),
                       frame_id=frame.frame_id, pose=_IDENTITY, point_stride=12, fields=_XYZ,
                       data=pts.astype("<f4", copy=False).tobytes())

@@ -9,7 +9,9 @@ Replay republishes on the recorded rig's keys (``--as-rig`` moves them to anothe
 while that rig is live (a health token of a service other than an observer: ``OBSERVERS``), since its
 recorded bridge state and skin would mix with the rig's own; ``--onto-live-rig`` overrides.
 With ``--foxglove`` every known message is also written in a form Foxglove decodes, on ``/foxglove/<key>``
-(``deploy.foxglove_export``); replay ignores those channels.
+(``deploy.foxglove_export``; clouds and the skin at most ``--cloud-hz`` per second with at most
+``--cloud-points`` points); replay ignores those channels. ``--foxglove-only`` writes those channels alone:
+a file Foxglove opens whole (no msgpack or liveliness channels it cannot decode), which replay cannot read.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from typing import IO, Any, Iterator
 
 import msgspec
 import zenoh
-from mcap.exceptions import McapError
+from mcap.exceptions import InvalidMagic, McapError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -82,8 +84,14 @@ class Record:
 class McapRecorder:
     """Writes Records to an MCAP file: a channel per key, a schema per message type (pure file I/O)."""
 
-    def __init__(self, stream: IO[bytes], keys: Keys, *, foxglove: bool = False):
+    def __init__(self, stream: IO[bytes], keys: Keys, *, foxglove: bool = False, native: bool = True,
+                 clouds=None):
+        """``native=False`` writes only the Foxglove channels (``foxglove`` then must be True); ``clouds``
+        (``deploy.foxglove_export.CloudLimits``) thins the Foxglove copies of clouds and skin."""
+        if not (native or foxglove):
+            raise ValueError("a recording with neither native nor Foxglove channels holds nothing")
         self.keys = keys
+        self.native = native
         self._types = message_types(keys)
         self._writer = Writer(stream, compression=CompressionType.ZSTD)
         self._writer.start(profile=PROFILE, library="mannequin-record")
@@ -95,7 +103,7 @@ class McapRecorder:
         if foxglove:
             from deploy.foxglove_export import FoxgloveChannels
 
-            self.foxglove = FoxgloveChannels(self._writer, keys)
+            self.foxglove = FoxgloveChannels(self._writer, keys, **({} if clouds is None else {"clouds": clouds}))
 
     def _schema_id(self, key: str, encoding: str) -> int:
         type_ = self._types.get(key) if encoding == MESSAGE_ENCODING else None
@@ -108,6 +116,14 @@ class McapRecorder:
         return self._schemas[name]
 
     def add(self, rec: Record) -> None:
+        if self.native:
+            self._add_native(rec)
+        if rec.encoding == MESSAGE_ENCODING:
+            self.count += 1
+            if self.foxglove is not None:
+                self.foxglove.add(rec)
+
+    def _add_native(self, rec: Record) -> None:
         ch = self._channels.get((rec.key, rec.encoding))
         if ch is None:
             meta = {"zenoh_encoding": rec.zenoh_encoding} if rec.zenoh_encoding else {}
@@ -118,10 +134,6 @@ class McapRecorder:
         self._seq[ch] = seq + 1
         self._writer.add_message(channel_id=ch, log_time=rec.log_time_ns, data=rec.payload,
                                  publish_time=rec.log_time_ns, sequence=seq)
-        if rec.encoding == MESSAGE_ENCODING:
-            self.count += 1
-            if self.foxglove is not None:
-                self.foxglove.add(rec)
 
     def finish(self) -> None:
         self._writer.finish()
@@ -140,6 +152,9 @@ def read_records(path: str | Path) -> Iterator[tuple[Record, str]]:
                               encoding=channel.message_encoding,
                               zenoh_encoding=channel.metadata.get("zenoh_encoding", "")),
                        schema.name if schema else "")
+        except InvalidMagic:
+            raise MannequinError(f"{path}: not an MCAP file (expected a recording of `mannequin record`, which "
+                                 "begins with the MCAP magic bytes)") from None
         except (McapError, ValueError, EOFError, KeyError, struct.error) as exc:
             raise MannequinError(f"{path}: not a readable MCAP recording: {exc}") from None
 
@@ -167,6 +182,8 @@ def _rekey(key: str, src: Keys, dst: Keys | None) -> str:
 # ----------------------------------------------------------------------------------------------------
 
 def _record_parser() -> argparse.ArgumentParser:
+    from deploy.foxglove_export import SIZE_NOTE, add_cloud_arguments
+
     p = argparse.ArgumentParser(prog="mannequin record", description=__doc__.split("\n\n")[0])
     p.add_argument("out", metavar="OUT.mcap", help="file to write (replaced if it exists)")
     p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
@@ -175,6 +192,10 @@ def _record_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=number(0.0), default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
     p.add_argument("--foxglove", action="store_true",
                    help="also write channels Foxglove decodes (open with deploy/foxglove-layout.json)")
+    p.add_argument("--foxglove-only", action="store_true",
+                   help="write only the channels Foxglove decodes: a file it opens whole, which replay cannot read. "
+                        + SIZE_NOTE)
+    add_cloud_arguments(p)
     add_zenoh_arguments(p)
     return p
 
@@ -206,7 +227,10 @@ def record_main(argv: list[str] | None = None) -> int:
     except (MannequinError, OSError) as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
         return 1
-    recorder = McapRecorder(stream, keys, foxglove=args.foxglove)
+    from deploy.foxglove_export import CloudLimits
+
+    recorder = McapRecorder(stream, keys, foxglove=args.foxglove or args.foxglove_only, native=not args.foxglove_only,
+                            clouds=CloudLimits(args.cloud_hz, args.cloud_points))
     try:
         with ServiceSession("record", keys, zenoh_config_from_args(args, rig)) as s:
             s.track(s.session.declare_subscriber(keys.all, on_sample))
@@ -230,7 +254,8 @@ def record_main(argv: list[str] | None = None) -> int:
     finally:
         recorder.finish()
         stream.close()
-    print(f"{prog}: wrote {recorder.count} message(s) to {out}", flush=True)
+    fox = "" if recorder.foxglove is None else f" ({recorder.foxglove.count} Foxglove message(s))"
+    print(f"{prog}: wrote {recorder.count} message(s){fox} to {out}", flush=True)
     return 0
 
 
@@ -286,7 +311,8 @@ def replay_main(argv: list[str] | None = None) -> int:
             print(f"{prog}: IN.mcap: {exc}", file=sys.stderr)
             return 2
         if not records:
-            print(f"{prog}: IN.mcap {args.recording}: holds no messages", file=sys.stderr)
+            print(f"{prog}: IN.mcap {args.recording}: holds no native messages (a Foxglove-only file, or an "
+                  "empty recording): replay needs one of `mannequin record` without --foxglove-only", file=sys.stderr)
             return 2
         src_keys = Keys(recorded_rig(records))
         dst_keys = Keys(args.as_rig) if args.as_rig else None

@@ -34,7 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "vent": ("firmware_bridge.cli:vent_main", "bring every chamber to atmosphere now, from any bridge mode"),
     "monitor": ("deploy.monitor:main", "live terminal view of a running rig"),
     "record": ("deploy.recording:record_main", "record every message of a rig to an MCAP file"),
-    "export": ("deploy.foxglove_export:export_main", "copy an MCAP recording with channels Foxglove decodes added"),
+    "export": ("deploy.foxglove_export:export_main", "write a recording's channels Foxglove decodes to a file it opens whole"),
     "replay": ("deploy.recording:replay_main", "republish an MCAP recording with its original timing"),
 }
 

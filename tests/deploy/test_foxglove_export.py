@@ -5,6 +5,8 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
+from foxglove.messages import PointCloud, SceneUpdate
 from mcap.reader import make_reader
 from mcap_protobuf.decoder import DecoderFactory
 
@@ -35,11 +37,11 @@ def _surface():
     return m.SimSurface(seq=1, stamp_ns=7, mesh=mesh, pressure_kpa=[1.0, 2.0, 3.0, 4.0]), v, t
 
 
-def test_export_adds_channels_foxglove_decodes_and_keeps_the_native_ones(tmp_path, capsys):
+def test_export_keep_native_adds_channels_foxglove_decodes_beside_the_native_ones(tmp_path, capsys):
     surface, verts, tris = _surface()
     src, out = tmp_path / "native.mcap", tmp_path / "foxglove.mcap"
     _native_recording(src, [(KEYS.sim_surface, m.encode(surface), "mannequin.SimSurface")])
-    assert main(["export", str(src), str(out)]) == 0, capsys.readouterr().err
+    assert main(["export", str(src), str(out), "--keep-native"]) == 0, capsys.readouterr().err
 
     cloud_src = next(m.decode(p, m.CloudFrame) for k, p, _ in stream() if k == KEYS.scanner_cloud)
     states_src = [m.to_builtins(m.decode(p, m.BridgeState)) for k, p, _ in stream() if k == KEYS.bridge_state]
@@ -88,3 +90,87 @@ def test_the_layout_opens_topics_the_export_writes():
         used |= set(panel.get("topics", {}))
         used |= {panel["topicPath"]} if "topicPath" in panel else set()
     assert used and used <= written, used - written
+
+
+CLOUD_GAP_NS = 100_000_000  # a 10 Hz scanner
+N_CLOUDS, CLOUD_POINTS = 31, 3000
+
+
+def _busy_recording(path):
+    """3 s of a 10 Hz scanner (3000 points a cloud) and skin, a 30 Hz bridge, liveliness, an unknown key."""
+    rng = np.random.default_rng(11)
+    surface, _, _ = _surface()
+    clouds = []
+    with open(path, "wb") as f:
+        rec = McapRecorder(f, KEYS)
+        rec.add(Record(KEYS.health("scanner"), b"put", 1, encoding=LIVELINESS_ENCODING))
+        for i in range(N_CLOUDS):
+            t = 1_000_000_000 + i * CLOUD_GAP_NS
+            pts = rng.normal(size=(CLOUD_POINTS, 3)).astype(np.float32)
+            clouds.append(pts)
+            frame = m.CloudFrame(seq=i, stamp_ns=t, frame_id="mannequin", source="virtual",
+                                 points=m.NDArray.from_numpy(pts))
+            rec.add(Record(KEYS.scanner_cloud, m.encode(frame), t))
+            rec.add(Record(KEYS.sim_surface, m.encode(surface), t + 1))
+            for j, (key, payload, _) in enumerate(stream(3)):
+                rec.add(Record(key, payload, t + 2 + j))
+        rec.finish()
+    return clouds
+
+
+def test_a_foxglove_only_export_holds_only_what_foxglove_decodes_at_the_chosen_cloud_rate_and_size(tmp_path, capsys):
+    src, out = tmp_path / "native.mcap", tmp_path / "fox.mcap"
+    clouds = _busy_recording(src)
+    assert main(["export", str(src), str(out), "--cloud-hz", "2", "--cloud-points", "500"]) == 0
+    assert "Foxglove message(s)" in capsys.readouterr().out
+    sdk = {s.name: s for s in (PointCloud.get_schema(), SceneUpdate.get_schema())}
+    decoders = DecoderFactory()
+    got_clouds, skins, states = [], [], 0
+    with open(out, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary.channels
+        for ch in summary.channels.values():
+            schema = summary.schemas.get(ch.schema_id)
+            assert ch.topic.startswith("/foxglove/") and schema is not None, ch.topic
+            assert FOXGLOVE_READS[ch.message_encoding] == schema.encoding, (ch.topic, ch.message_encoding)
+            if ch.message_encoding == "protobuf":  # the Foxglove SDK's own schemas, byte for byte
+                assert schema.data == sdk[schema.name].data, schema.name
+            else:
+                assert json.loads(schema.data)["type"] == "object"
+        for schema, ch, msg in reader.iter_messages(log_time_order=True):
+            if ch.message_encoding == "json":
+                json.loads(msg.data)
+                states += ch.topic == "/foxglove/" + KEYS.bridge_state
+                continue
+            decoded = decoders.decoder_for(ch.message_encoding, schema)(msg.data)
+            if ch.topic == "/foxglove/" + KEYS.scanner_cloud:
+                got_clouds.append((msg.log_time, np.frombuffer(decoded.data, "<f4").reshape(-1, 3)))
+            else:
+                skins.append(msg.log_time)
+    span_s = (N_CLOUDS - 1) * CLOUD_GAP_NS / 1e9
+    assert len(got_clouds) == len(skins) == int(span_s * 2) + 1  # 2 Hz over 3 s: 0, 0.5 ... 3.0 s
+    assert np.diff([t for t, _ in got_clouds]).min() >= 500_000_000
+    for t, pts in got_clouds:
+        original = clouds[(t - 1_000_000_000) // CLOUD_GAP_NS]
+        assert len(pts) == 500
+        assert np.isin(pts.view([("", pts.dtype)] * 3), original.view([("", original.dtype)] * 3)).all()
+    assert states == N_CLOUDS * 3  # the light channels are not thinned
+    assert list(read_records(out)) == []  # nothing native: replay has nothing to read
+
+
+def test_export_of_a_file_that_is_not_mcap_is_one_line_naming_it(tmp_path, capsys):
+    toml = tmp_path / "rig.toml"
+    toml.write_text("# This is a rig file\n[rig]\nname = 'x'\n")
+    assert main(["export", str(toml), str(tmp_path / "out.mcap")]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line == (f"mannequin export: IN.mcap {toml}: not an MCAP file (expected a recording of "
+                    "`mannequin record`, which begins with the MCAP magic bytes)"), line
+    assert not (tmp_path / "out.mcap").exists()
+
+
+@pytest.mark.parametrize("bad", [["--cloud-hz", "-1"], ["--cloud-points", "-5"]])
+def test_cloud_limits_refuse_negative_values(tmp_path, bad):
+    with pytest.raises(SystemExit) as exc:
+        main(["export", str(tmp_path / "a.mcap"), str(tmp_path / "b.mcap"), *bad])
+    assert exc.value.code == 2

@@ -65,7 +65,10 @@ def test_record_then_replay_round_trip(router, tmp_path):
     try:
         rec1 = start("record", str(first), "--connect", router, "--mode", "client", "--count", str(len(sent)),
                      "--foxglove", name="record1")  # the Foxglove copies must not disturb the replay below
+        fox = start("record", str(tmp_path / "fox.mcap"), "--connect", router, "--mode", "client", "--count",
+                    str(len(sent)), "--foxglove-only", "--cloud-hz", "0", name="record-fox")
         rec1.wait_for(r"mannequin record: ready", 30)
+        fox.wait_for(r"mannequin record: ready", 30)
         conf = make_zenoh_config(mode="client", connect=[router], listen=[])
         with ServiceSession("producer", KEYS, conf) as s:
             pubs = {k: s.track(s.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK))
@@ -76,7 +79,10 @@ def test_record_then_replay_round_trip(router, tmp_path):
                 time.sleep(max(t0 + i * GAP_S - time.monotonic(), 0))  # a paced stream, not a wait on an outcome
                 pubs[key].put(payload)
             assert rec1.popen.wait(30) == 0, rec1.output
+            assert fox.popen.wait(30) == 0, fox.output
         got1 = data(first)
+        # the Foxglove-only recorder wrote the Foxglove channels alone, nothing replay reads
+        assert data(tmp_path / "fox.mcap") == [] and foxglove_topics(tmp_path / "fox.mcap") == foxglove_topics(first)
         assert foxglove_topics(first) >= {"/foxglove/" + KEYS.bridge_state, "/foxglove/" + KEYS.scanner_cloud}
         assert [(k, p) for k, p, _, _ in got1] == [(k, p) for k, p, _ in sent]
         assert [n for *_, n in got1] == [n for *_, n in sent]  # schema names
@@ -117,7 +123,8 @@ def test_replay_rejects_a_file_that_is_not_mcap(tmp_path):
     proc = Proc(mannequin("replay", str(bad), "--connect", "tcp/127.0.0.1:9"), "replay-bad", tmp_path)
     assert proc.popen.wait(30) == 2
     proc.stop()
-    assert "not a readable MCAP recording" in proc.output
+    (line,) = [x for x in proc.output.splitlines() if x.strip()]
+    assert f"{bad}: not an MCAP file (expected a recording of `mannequin record`" in line, line
 
 
 def test_replay_rejects_a_negative_speed(tmp_path):
