@@ -44,7 +44,7 @@ SOURCE_VOXEL_M = 0.003
 VENTED_TOL_KPA = 0.3
 STATE_WINDOW_S = 0.5  # bridge states averaged per chamber (sensor noise) before the capture
 STATE_WAIT_S = 5.0  # how long to wait for the bridge's first state
-JOB_QUERY_S = 3.0  # how long the optimizer has to say whether a job runs
+JOB_QUERY_S = 10.0  # how long the optimizer has to say whether a job runs (a loaded machine answers late)
 ACTIVE_JOB_STATES = ("queued", "running", "paused")
 
 

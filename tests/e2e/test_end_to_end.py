@@ -94,6 +94,11 @@ def test_scanner_restart_pauses_the_job_which_then_continues(stack, client, keys
     wait_until(lambda: "scanner" in ask(client, keys, msg.JobStatusQuery(job_id=job_id)).job.message, 60,
                "the job to report that it waits for the scanner")
     assert progress.result(job_id) is None  # paused, not failed
+    # a zero-pressure scan now would see a rig a job is about to move: scanner-calibrate refuses, naming the job
+    cal = subprocess.run(mannequin("scanner-calibrate", "--rig", str(stack.rig_path), "--connect", stack.endpoint),
+                         capture_output=True, text=True, timeout=120)
+    assert cal.returncode == 1 and cal.stdout == "", cal.stdout + cal.stderr
+    assert re.search(rf"refused: job {job_id} is (running|paused): .*mannequin vent", cal.stderr), cal.stderr
     stack.start("scanner")
     res = wait_until(lambda: progress.result(job_id), 300, "the job's result after the scanner came back")
     assert res.state == "done", res.reason
