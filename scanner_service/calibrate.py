@@ -122,8 +122,8 @@ def not_vented(states, job, chamber_names: Sequence[str], tol_kpa: float = VENTE
 
     ``states`` are the bridge's ``BridgeState`` messages of a short window (the mean of each chamber is
     compared, so one noisy reading does not decide); ``job`` is the optimizer's current ``JobStatus``
-    (None: no optimizer, or no job). The newest state's setpoint counts too: a setpoint above the
-    tolerance is about to inflate the rig.
+    (None: no optimizer, or no job). Setpoints count too: any state of the window in which the bridge
+    was active with a setpoint above the tolerance means the rig is being inflated.
     """
     if job is not None and job.state in ACTIVE_JOB_STATES:
         return (f"job {job.job_id} is {job.state}: it moves the chambers; cancel it and vent the rig first "
@@ -131,16 +131,15 @@ def not_vented(states, job, chamber_names: Sequence[str], tol_kpa: float = VENTE
     if not states:
         return "no bridge state arrived, so nothing says the rig is vented"
     mean = np.mean([s.measured_kpa for s in states], axis=0)
-    setpoint = np.asarray(states[-1].setpoint_kpa, dtype=np.float64)
-    active = states[-1].mode == "active"
+    held = [s.setpoint_kpa for s in states if s.mode == "active" and max(abs(x) for x in s.setpoint_kpa) > tol_kpa]
     names = list(chamber_names) if len(chamber_names) == len(mean) else [f"channel {i}" for i in range(len(mean))]
     over = [f"{n} {p:.2f} kPa" for n, p in zip(names, mean) if abs(p) > tol_kpa]
     if over:
         return (f"the chambers are not vented ({', '.join(over)}; vented is within {tol_kpa:g} kPa of 0): "
                 "vent the rig first (mannequin vent)")
-    if active and (np.abs(setpoint) > tol_kpa).any():
-        held = ", ".join(f"{n} {p:.2f}" for n, p in zip(names, setpoint))
-        return f"the bridge holds a setpoint ({held} kPa): vent the rig first (mannequin vent)"
+    if held:
+        setpoint = ", ".join(f"{n} {p:.2f}" for n, p in zip(names, held[-1]))
+        return f"the bridge holds a setpoint ({setpoint} kPa): vent the rig first (mannequin vent)"
     return None
 
 

@@ -106,6 +106,8 @@ def test_only_a_vented_rig_without_a_job_counts_as_vented():
     # zero pressure, but a setpoint on its way up, or a job that will move the rig
     rising = [_state([0.0] * 4, [2.0, 2.0, 0.0, 0.0], "active")]
     assert "holds a setpoint (chest 2.00" in not_vented(rising, None, names)
+    started = noisy + rising + [_state([0.05] * 4, [0.0] * 4, "inactive")]  # a job began within the window
+    assert "holds a setpoint (chest 2.00" in not_vented(started, None, names)
     job = m.JobStatus(job_id="j7", state="running")
     assert "job j7 is running" in not_vented(noisy, job, names)
     assert not_vented(noisy, m.JobStatus(job_id="j6", state="done"), names) is None
