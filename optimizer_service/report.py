@@ -152,6 +152,11 @@ def convergence_figure(res: SolveResult, best_reachable_mm: float | None = None)
         lines.append(ax1.axhline(zero.mean_err_mm, color="dimgrey", ls=":", lw=1.4,
                                  label=f"at zero pressure: {zero.mean_err_mm:.2f} mm"))
         tops.append(zero.mean_err_mm)
+    else:  # said, so that a reader does not look for the line
+        from matplotlib.lines import Line2D
+
+        lines.append(Line2D([], [], color="dimgrey", ls=":", lw=1.4,
+                            label="at zero pressure: not measured in this solve"))
     if best_reachable_mm is not None:
         lines.append(ax1.axhline(best_reachable_mm, color="tab:green", ls="--",
                                  label=f"best reachable: {best_reachable_mm:.2f} mm (mannequin reach)"))

@@ -69,8 +69,10 @@ def _hold_pressure(rig, endpoint: str, kpa: list[float], timeout_s: float) -> No
 
         def there():
             s = sub.try_recv()
-            return s is not None and all(p >= k / 2 for p, k in zip(m.decode(s.payload.to_bytes(),
-                                                                              m.BridgeState).measured_kpa, kpa) if k > 0)
+            if s is None:
+                return False
+            measured = m.decode(s.payload.to_bytes(), m.BridgeState).measured_kpa
+            return all(p >= k / 2 for p, k in zip(measured, kpa) if k > 0)
         wait_until(there, timeout_s, f"the bridge to measure {kpa} kPa")
         sub.undeclare()
 

@@ -63,6 +63,8 @@ def test_convergence_legend_leaves_the_lines_free_and_counts_whole_actuations(n)
 def test_no_zero_pressure_line_when_the_solve_never_measured_rest():
     fig = convergence_figure(_result([[3.0, 3.0, 3.0, 3.0], [2.0, 3.0, 4.0, 5.0]], [6.0, 5.0]))
     assert not any(ln.get_label().startswith("at zero pressure") for ln in fig.axes[0].get_lines())
+    (legend,) = fig.legends
+    assert "at zero pressure: not measured in this solve" in [t.get_text() for t in legend.get_texts()]
     plt.close(fig)
 
 
