@@ -6,14 +6,14 @@ launcher), submits a bundled target body, shows each actuation as it happens wit
 an estimate of what is left, and ends with the error in the target's given frame at zero pressure
 and at the end, beside the error under the estimated pose. Only the skin's settling lag runs faster
 than real time (the demo says so); the pneumatics, the PID loop, the scanner and every message are as
-on a real rig. Ctrl-C cancels the job (the rig is vented), shuts every process down and exits 130.
+on a real rig. Ctrl-C (SIGTERM, SIGHUP, or the output closed) cancels the job (the rig is vented),
+shuts every process down and exits 128 + the signal's number (130 for Ctrl-C, 141 for the output).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
-import signal
 import sys
 import threading
 import time
@@ -28,6 +28,7 @@ from shared.cli import count, number, unwritable
 from shared.config import DEFAULT_RIG, load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
+from shared.lifecycle import OwnerStop
 from shared.registry import SOLVERS
 from shared.session import ServiceSession, make_zenoh_config
 
@@ -227,10 +228,10 @@ def main(argv: list[str] | None = None) -> int:
     # a service finishing its shutdown under load takes more than the launcher's default 5 s before SIGKILL
     stack = Stack(rig, rig_path=args.rig, endpoint=args.endpoint, services=specs, out=log, grace_s=20.0)
 
-    def on_signal(*_):
-        raise KeyboardInterrupt
-
-    signal.signal(signal.SIGTERM, on_signal)
+    # SIGINT, SIGTERM, SIGHUP or the output closed: before and after the job they stop the demo at once
+    # (KeyboardInterrupt); while the job runs follow() cancels it and waits for the rig to be vented
+    stop = OwnerStop().install()
+    stop.interrupt = True
     code = 1
     live = LiveLine(console, t0)
     try:
@@ -250,6 +251,10 @@ def main(argv: list[str] | None = None) -> int:
                 zero_given = zero_pressure_error(ss.session, keys, rig, target, args.pose_mode)
                 console.print(f"at zero pressure, in the target's given frame: mean {zero_given[0]:.2f} mm, "
                               f"max {zero_given[1]:.1f} mm [{time.monotonic() - t0:.0f} s]")
+                stop.interrupt = False  # from the submit on, a stop is the job's cancel (follow)
+                if stop.check_output() or stop.requested:
+                    raise KeyboardInterrupt
+                updates = ss.session.declare_subscriber(keys.optimizer_progress)  # before the submit: no update missed
                 reply = request(ss.session, keys, msg.JobSubmit(
                     target=target.to_message(), target_name=loaded.path.stem, solver=solver,
                     options={"max_actuations": args.max_actuations}, max_steps=args.max_steps,
@@ -267,26 +272,35 @@ def main(argv: list[str] | None = None) -> int:
                     live.set(f"{solver}: actuation {update.actuation + 1} of at most {args.max_actuations}")
                     return row
 
-                res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout, on_progress=on_progress)
+                try:
+                    res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout,
+                                 on_progress=on_progress, stop=stop, updates=updates)
+                finally:
+                    updates.undeclare()
+                stop.interrupt = True
         console.print(errors_table(zero_given, clock.first, res, args.pose_mode))
         report = Path(res.run_dir)
         pictures = sorted(p.name for p in report.glob("*.png"))
         console.print(f"run folder: {report}" + (f" (pictures: {', '.join(pictures)})" if pictures else ""))
         console.print(f"demo finished in {time.monotonic() - t0:.0f} s")
-        if res.state == "cancelled":  # Ctrl-C during the job: follow() cancelled it and the rig was brought to rest
-            console.print(f"[yellow]interrupted: the job was cancelled ({res.rest or 'rig at rest'})")
-            code = 130
+        if stop.requested:  # stopped during the job: follow() cancelled it and the rig was brought to rest
+            console.print(f"[yellow]interrupted ({stop.what()}): the job ended {res.state} "
+                          f"({res.rest or 'rig at rest'})")
+            code = stop.exit_code
         else:
             code = 0 if res.state == "done" else 1
     except KeyboardInterrupt:
         console.print("[yellow]interrupted: stopping every service ...")
-        code = 130
+        code = stop.exit_code or 130
     except MannequinError as exc:
         console.print(f"[red]{prog}: {exc}")
+        code = stop.exit_code or 1
     finally:
+        stop.interrupt = False  # a second Ctrl-C must not cut the stack's shut-down short
         with console.status("stopping the stack ..."):
             stack.stop()
         log.close()
+        stop.uninstall()
     return code
 
 

@@ -12,7 +12,8 @@ import zenoh
 from shared.config import load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
-from shared.session import ServiceSession, add_zenoh_arguments, query_until_routed, zenoh_config_from_args
+from shared.session import (ServiceAbsent, ServiceSession, add_zenoh_arguments, query_until_routed,
+                            zenoh_config_from_args)
 from shared.lifecycle import stop_on_signals, wait_until_stopped
 
 from .safety import VENT_TOL_KPA
@@ -78,12 +79,19 @@ def build_vent_parser() -> argparse.ArgumentParser:
     return p
 
 
-def _vent_query(session, keys: Keys, req, deadline: float):
-    """Send the vent until the bridge answers (a just-opened session may not have its routes yet)."""
+PRESENCE_LISTEN_S = 1.0  # as `mannequin status` listens: then a vent nobody answers says no bridge is up
+
+
+def send_vent(session, keys: Keys, req, deadline: float):
+    """Send the vent until the bridge answers (a just-opened session may not have its routes yet); the
+    bridge's reply, or None at the deadline. With no ``health/bridge`` token after PRESENCE_LISTEN_S of
+    listening (``mannequin status``'s look) ServiceAbsent is raised at once: no bridge is up to vent."""
     from shared import messages as m
+    from shared.session import services_present
 
     r = query_until_routed(session, keys.bridge_vent, m.encode(req), timeout_s=deadline - time.monotonic(),
-                           retry_s=0.2, query_timeout_s=5.0)
+                           retry_s=0.2, query_timeout_s=5.0,
+                           present=lambda: "bridge" in services_present(session, keys, PRESENCE_LISTEN_S))
     if r is None:
         return None
     if r.ok is None:
@@ -128,7 +136,12 @@ def vent_main(argv: list[str] | None = None) -> int:
             states = z.declare_subscriber(keys.bridge_state, zenoh.handlers.RingChannel(1))  # the newest only
             events = z.declare_subscriber(keys.bridge_events, zenoh.handlers.FifoChannel(256))
             deadline = time.monotonic() + args.timeout
-            reply = _vent_query(z, keys, m.VentRequest(source="operator", reason=args.reason), deadline)
+            try:
+                reply = send_vent(z, keys, m.VentRequest(source="operator", reason=args.reason), deadline)
+            except ServiceAbsent:
+                print(f"{prog}: no bridge present on rig {rig.name!r} (no health/bridge token; is `mannequin up` "
+                      "running, is --connect right?)", file=sys.stderr)
+                return 1
             if reply is None:
                 print(f"{prog}: no bridge answered on {keys.bridge_vent} within {args.timeout:g} s "
                       "(is `mannequin up` running?)", file=sys.stderr)

@@ -900,8 +900,8 @@ def calibrate_parser():
                     "samples), validate it on held-out actuations and keep it beside the rig file as "
                     "<rig stem>.calibration.toml when it predicts them better. By default against the running rig "
                     "over Zenoh (mannequin up --rig FILE): each designed actuation is settled and scanned like a "
-                    "job's, and the rig is vented at the end. Ctrl-C vents the rig and leaves any existing "
-                    "calibration as it was (exit 130).")
+                    "job's, and the rig is vented at the end. Ctrl-C (SIGTERM, SIGHUP, the output closed) vents the "
+                    "rig and leaves any existing calibration as it was (exit 128 + the signal: 130 for Ctrl-C).")
     p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file (the model to calibrate, and its limits)")
     p.add_argument("--plant", default=None,
                    help="'zenoh' (the running rig, the default), 'sim' (in-process simulated rig, the default with "
@@ -925,18 +925,13 @@ def calibrate_parser():
     return p
 
 
-def _raise_interrupt(*_) -> None:
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
-    import signal
     import sys
 
     from optimizer_service.driver import NO_REST
     from optimizer_service.plant import load_plant
     from shared.config import load_rig
-    from shared.lifecycle import stop_on_signals
+    from shared.lifecycle import OwnerStop
 
     parser = calibrate_parser()
     args = parser.parse_args(argv)
@@ -969,12 +964,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mannequin calibrate: error: {exc}", file=sys.stderr)
         return 2
     plant_name = ""
-    stop = stop_on_signals()  # Ctrl-C / SIGTERM during the sequence: finish the wait, vent, exit 130
+    # Ctrl-C, SIGTERM, SIGHUP or the output closed during the sequence: finish the wait, vent, exit 128 + n
+    stop = OwnerStop().install()
+    should_stop = lambda: stop.check_output() or stop.requested  # noqa: E731
     try:
         if pressures is not None:
             if spec == "zenoh":
                 plant_name = f"rig {rig.name!r} over Zenoh"
-                plant = rig_plant(rig, args, say, stop.is_set)
+                plant = rig_plant(rig, args, say, should_stop)
             else:
                 options = {"seed": args.seed}
                 if spec == "sim" and args.plant_rig:
@@ -982,14 +979,15 @@ def main(argv: list[str] | None = None) -> int:
                 plant_name = spec + (f" ({Path(args.plant_rig).name})" if args.plant_rig else "")
                 plant = load_plant(spec, rig, **options)
             say(f"designed sequence: {n_fit} actuations to fit, {n_held} held out, on {plant_name}")
-            f, h, rest = run_sequence(rig, plant, pressures, n_fit, say, stop.is_set)
+            f, h, rest = run_sequence(rig, plant, pressures, n_fit, say, should_stop)
             fit_shots += f
             held += h
             if rest != NO_REST:
                 say(f"sequence done: rig {rest}")
-        # the fit only computes (the rig is at rest): Ctrl-C now simply ends it
-        signal.signal(signal.SIGINT, _raise_interrupt)
-        signal.signal(signal.SIGTERM, _raise_interrupt)
+        # the fit only computes (the rig is at rest): a signal now simply ends it
+        if stop.requested:
+            raise KeyboardInterrupt
+        stop.interrupt = True
         groups = tuple(g for g in GROUPS if not (g == "footprints" and args.no_footprints))
         result = fit(rig, fit_shots, held, nodes=args.nodes, groups=groups, max_nfev=args.max_evals,
                      plant=plant_name, runs=args.from_runs, progress=say,
@@ -997,7 +995,7 @@ def main(argv: list[str] | None = None) -> int:
     except (Cancelled, KeyboardInterrupt) as exc:
         rest = getattr(exc, "rest", "")
         print(f"mannequin calibrate: cancelled{': rig ' + rest if rest else ''}; {untouched}", file=sys.stderr)
-        return 130
+        return stop.exit_code or 130
     except CalibrationError as exc:
         rest = getattr(exc, "rest", "")
         print(f"mannequin calibrate: refused: {exc}{'; rig ' + rest if rest else ''} ({untouched})", file=sys.stderr)
@@ -1007,8 +1005,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mannequin calibrate: failed: {exc}{'; rig ' + rest if rest else ''}; {untouched}", file=sys.stderr)
         return 1
     finally:
-        signal.signal(signal.SIGINT, signal.default_int_handler)
-        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        stop.uninstall()
     cal = result.calibration
     for name, x, s in zip(result.names, result.x, result.sigma):
         say(f"  {name:24s} {x:9.4f} ± {s:.4f}")

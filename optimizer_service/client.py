@@ -1,8 +1,9 @@
 """``mannequin run TARGET`` and ``mannequin resume RUN_DIR``: submit a job to a running stack and follow it.
 
 The target travels inline (as mesh bytes), so the optimizer may run on another machine. Progress
-shows one row per actuation; Ctrl-C cancels the job (the rig is brought to rest) and waits for its
-result. Arguments are checked here before anything is sent (exit 2 naming the argument); a refusal
+shows one row per actuation; Ctrl-C, SIGTERM, SIGHUP or the output closed (``| head``, a ``| tee`` that
+was stopped) cancel the job (the rig is brought to rest), wait for its result and exit 128 + the
+signal's number (``shared.lifecycle.OwnerStop``). Arguments are checked here before anything is sent (exit 2 naming the argument); a refusal
 by the optimizer is shown as a sentence.
 """
 
@@ -24,12 +25,18 @@ from shared.cli import count, number
 from shared.config import RigConfig, load_rig
 from shared.errors import MannequinError, PayloadError, ServiceUnavailable
 from shared.keys import Keys
+from shared.lifecycle import OwnerStop
 from shared.cliargs import pressures
 from shared.registry import SOLVERS
 from shared.session import (ServiceAbsent, ServiceSession, add_zenoh_arguments, query_until_routed,
                             services_present, zenoh_config_from_args)
 
 FIRST_CONTACT_S = 5.0  # an absent optimizer is reported this soon
+STATUS_POLL_S = 5.0  # with no progress message for this long, the job's status is asked (it may have ended)
+STATUS_QUERY_S = 10.0  # a status, cancel or vent request gives up after this long
+CANCEL_GRACE_S = 30.0  # a cancelled job ends within its rest time ([jobs] rest_timeout_s) and this, else the
+# bridge is asked to vent
+POLL_S = 0.05
 
 
 class UsageError(MannequinError):
@@ -103,53 +110,110 @@ def result_table(res: msg.JobResult, rig: RigConfig) -> Table:
     return t
 
 
+def _job_status(session: zenoh.Session, keys: Keys, job_id: str) -> msg.JobReply:
+    return request(session, keys, msg.JobStatusQuery(job_id=job_id), timeout_s=STATUS_QUERY_S)
+
+
+def _vent_directly(session: zenoh.Session, keys: Keys, console: Console, why: str) -> None:
+    """The bridge's own vent (allowed from every mode), for when the optimizer cannot bring the rig to rest."""
+    from firmware_bridge.cli import send_vent
+
+    try:
+        reply = send_vent(session, keys, msg.VentRequest(source="operator", reason=why),
+                          time.monotonic() + STATUS_QUERY_S)
+    except MannequinError as exc:  # ServiceAbsent included: no bridge to ask
+        console.print(f"[red]could not vent the rig: {exc}; run `mannequin vent`")
+        return
+    if reply is None or not reply.ok:
+        console.print(f"[red]the bridge did not vent the rig ({'no answer' if reply is None else reply.reason}); "
+                      "run `mannequin vent`")
+    else:
+        console.print(f"[yellow]asked the bridge to vent the rig: {reply.reason}")
+
+
 def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, rig: RigConfig,
            timeout_s: float | None = None, on_progress=None, run_dir: str = "",
-           interrupted: threading.Event | None = None) -> msg.JobResult:
-    """Print progress of ``job_id`` until its result arrives; Ctrl-C cancels the job (and sets ``interrupted``).
+           stop: OwnerStop | None = None, updates=None) -> msg.JobResult:
+    """Print progress of ``job_id`` until its result arrives, and return the result.
 
+    ``updates`` is a subscriber on optimizer/progress declared before the job was submitted (else one is
+    declared here). A result that went out before it was routed is not missed: the job's status is asked
+    at once and after every STATUS_POLL_S without a message, and a status query of an ended job carries
+    its result. ``stop`` (an installed ``OwnerStop``: a signal, or the output closed) cancels the job;
+    the rig is brought to rest by the job's end, or vented through the bridge when the optimizer does
+    not answer the cancel, does not end the job within its rest time and CANCEL_GRACE_S, or a second
+    signal comes.
     ``on_progress(update)`` may return text shown at the end of each row (the demo's clock).
     """
-    sub = session.declare_subscriber(keys.optimizer_progress)
+    sub = updates if updates is not None else session.declare_subscriber(keys.optimizer_progress)
     presence = session.liveliness().declare_subscriber(keys.health("optimizer"))  # a crash mid-job ends the wait
     header = ["act", "step", "kind", "D", "mean mm", "max mm", "pressures kPa (" + ", ".join(rig.chamber_names) + ")"]
     console.print("  ".join(header), style="bold")
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
+    cancel_by = None  # when the cancelled job must have ended, else the bridge is asked to vent
+    vented = False
+    ask_at = time.monotonic()  # the status is asked at once: the job may have ended before `sub` was routed
+
+    def ended(res: msg.JobResult) -> msg.JobResult:
+        console.print(result_table(res, rig))
+        return res
+
     try:
         while True:
+            now = time.monotonic()
+            if stop is not None:
+                stop.check_output()
+                if stop.requested and cancel_by is None:
+                    cancel_by = now + rig.jobs.rest_timeout_s + CANCEL_GRACE_S
+                    console.print(f"[yellow]{stop.what()}: cancelling job {job_id} (the rig is brought to rest) ...")
+                    try:
+                        reply = request(session, keys, msg.JobCancel(job_id=job_id), timeout_s=STATUS_QUERY_S)
+                        refused = "" if reply.ok else plain_reason(reply.reason)
+                    except MannequinError as exc:
+                        refused = str(exc)
+                    if refused:
+                        console.print(f"[yellow]the optimizer did not cancel: {refused}")
+                        cancel_by = now  # vent now
+                if cancel_by is not None and not vented and (now >= cancel_by or stop.signals > 1):
+                    vented, cancel_by = True, now + CANCEL_GRACE_S
+                    _vent_directly(session, keys, console, f"client of job {job_id} stopped ({stop.what()})")
+                elif vented and (now >= cancel_by or stop.signals > 2):
+                    raise MannequinError(f"job {job_id} did not end after its cancel; the bridge was asked to "
+                                         "vent the rig (`mannequin status` shows it)")
+            gone = presence.try_recv()
+            if gone is not None and gone.kind == zenoh.SampleKind.DELETE:
+                resume = f"; `mannequin resume {run_dir}` continues it" if run_dir else ""
+                raise ServiceUnavailable(f"the optimizer went away during job {job_id} (crashed or stopped): "
+                                         f"the bridge brings the rig to rest{resume}")
+            sample = sub.try_recv()
+            if sample is None:
+                if now >= ask_at:
+                    ask_at = now + STATUS_POLL_S
+                    reply = _job_status(session, keys, job_id)
+                    if not reply.ok:  # the service knows a newer job only: this one ended long ago
+                        raise MannequinError(f"job {job_id}: {plain_reason(reply.reason)}"
+                                             + (f" (its report: {run_dir}/result.json)" if run_dir else ""))
+                    if reply.result is not None:
+                        return ended(reply.result)
+                if deadline is not None and now > deadline and cancel_by is None:
+                    raise MannequinError(f"no result for job {job_id} within {timeout_s:g} s")
+                time.sleep(POLL_S)
+                continue
+            ask_at = time.monotonic() + STATUS_POLL_S
             try:
-                gone = presence.try_recv()
-                if gone is not None and gone.kind == zenoh.SampleKind.DELETE:
-                    resume = f"; `mannequin resume {run_dir}` continues it" if run_dir else ""
-                    raise ServiceUnavailable(f"the optimizer went away during job {job_id} (crashed or stopped): "
-                                             f"the bridge brings the rig to rest{resume}")
-                sample = sub.try_recv()
-                if sample is None:
-                    if deadline is not None and time.monotonic() > deadline:
-                        raise MannequinError(f"no result for job {job_id} within {timeout_s:g} s")
-                    time.sleep(0.05)
-                    continue
-                try:
-                    update = msg.decode(sample.payload.to_bytes(), msg.OptimizerUpdate)
-                except PayloadError as exc:
-                    console.print(f"[yellow]ignored a bad progress message: {exc}")
-                    continue
-                if update.job_id != job_id:
-                    continue
-                if isinstance(update, msg.JobResult):
-                    console.print(result_table(update, rig))
-                    return update
-                extra = on_progress(update) if on_progress is not None else ""
-                console.print("  ".join(progress_row(update)) + (f"  {extra}" if extra else ""))
-            except KeyboardInterrupt:
-                if interrupted is not None:
-                    interrupted.set()
-                console.print("[yellow]Ctrl-C: cancelling the job (the rig is brought to rest) ...")
-                reply = request(session, keys, msg.JobCancel(job_id=job_id))
-                if not reply.ok:
-                    console.print(f"[yellow]the optimizer did not cancel: {plain_reason(reply.reason)}")
+                update = msg.decode(sample.payload.to_bytes(), msg.OptimizerUpdate)
+            except PayloadError as exc:
+                console.print(f"[yellow]ignored a bad progress message: {exc}")
+                continue
+            if update.job_id != job_id:
+                continue
+            if isinstance(update, msg.JobResult):
+                return ended(update)
+            extra = on_progress(update) if on_progress is not None else ""
+            console.print("  ".join(progress_row(update)) + (f"  {extra}" if extra else ""))
     finally:
-        sub.undeclare()
+        if updates is None:
+            sub.undeclare()
         presence.undeclare()
 
 
@@ -169,6 +233,8 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
     ``precheck(rig)`` runs the quick local checks (exit 2 on a bad argument); ``make_request(rig)`` the
     slow rest (reading a target mesh takes seconds under load), in a thread while the session opens
     and looks for an optimizer, so "no optimizer" comes within seconds, not after the mesh is read.
+    From the submit on, this client owns the job: SIGINT, SIGTERM, SIGHUP or its output closed cancel
+    it and the exit status says which (``OwnerStop.exit_code``: 130, 143, 129, 141).
     """
     console = Console()
     try:
@@ -189,6 +255,7 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
         finally:
             done.set()
 
+    stop = OwnerStop().install()
     threading.Thread(target=build, name="build-request", daemon=True).start()
     try:
         keys = Keys(rig.name)
@@ -197,28 +264,37 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
                 if not (done.is_set() and isinstance(built.get("exc"), MannequinError)):  # else: the bad argument
                     raise ServiceUnavailable(f"no optimizer service on rig {keys.rig!r} (no health/optimizer "
                                              "token): start the stack with `mannequin up`")
-            done.wait()
+            while not done.wait(POLL_S):
+                if stop.requested:  # nothing submitted yet: nothing to cancel
+                    return stop.exit_code
             if "exc" in built:
                 exc = built["exc"]
                 if isinstance(exc, MannequinError):
                     print(f"{prog}: {exc}", file=sys.stderr)
                     return 2
                 raise exc
-            req = built["req"]
-            reply = request(ss.session, keys, req)
-            if not reply.ok:
-                print(f"{prog}: the optimizer refused the job: {plain_reason(reply.reason)}", file=sys.stderr)
-                return 1
-            console.print(f"job {reply.job.job_id} accepted; run folder {reply.job.run_dir}")
-            interrupted = threading.Event()
-            res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout, run_dir=reply.job.run_dir,
-                         interrupted=interrupted)
-            if res.state == "cancelled" and interrupted.is_set():
-                return 130  # the user's Ctrl-C, as a shell reports it (the job ended cancelled, the rig at rest)
+            if stop.requested:
+                return stop.exit_code
+            # subscribed before the submit, so the job's first updates (and a result at once) are not missed
+            updates = ss.session.declare_subscriber(keys.optimizer_progress)
+            try:
+                reply = request(ss.session, keys, built["req"])
+                if not reply.ok:
+                    print(f"{prog}: the optimizer refused the job: {plain_reason(reply.reason)}", file=sys.stderr)
+                    return stop.exit_code or 1
+                console.print(f"job {reply.job.job_id} accepted; run folder {reply.job.run_dir}")
+                res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout,
+                             run_dir=reply.job.run_dir, stop=stop, updates=updates)
+            finally:
+                updates.undeclare()
+            if stop.requested:  # the job ended (cancelled, the rig at rest) because this client was stopped
+                return stop.exit_code
             return 0 if res.state == "done" else 1
     except MannequinError as exc:
         print(f"{prog}: {exc}", file=sys.stderr)
-        return 1
+        return stop.exit_code or 1
+    finally:
+        stop.uninstall()
 
 
 def run_main(argv: list[str] | None = None) -> int:

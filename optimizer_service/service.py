@@ -125,7 +125,8 @@ class OptimizerService:
             case msg.JobStatusQuery(job_id=job_id):
                 if self.job is None or (job_id and job_id != self.job.spec.job_id):
                     return self._refuse(f"no job {job_id or '(current)'} known to this service")
-                return msg.JobReply(ok=True, job=self.job.status())
+                published = self._published == self.job.spec.job_id
+                return msg.JobReply(ok=True, job=self.job.status(), result=self.job.result if published else None)
         return self._refuse(f"unhandled request {type(request).__name__}")
 
     def _refuse(self, reason: str) -> msg.JobReply:
@@ -246,6 +247,7 @@ class OptimizerService:
                                    run_dir=str(job.run_folder.path))
         finally:
             plant.close()
+        job.result = result  # a status query answers with it from now on (a resume that failed in replay too)
         self._published = job.spec.job_id  # before the result goes out: whoever hears it may submit at once
         self.progress.put(msg.encode(result))
         print(f"mannequin optimizer: job {job.spec.job_id} {result.state} after {result.actuations} actuations"

@@ -196,6 +196,11 @@ def main(argv: list[str] | None = None) -> int:
         return _main(argv)
     except KeyboardInterrupt:  # also during the subcommand's imports (open3d, zenoh: up to a second)
         return 130
+    except BrokenPipeError:  # `mannequin status | head -3`: the reader went away; the rest of the output too
+        from .lifecycle import EXIT_OUTPUT_CLOSED, silence_output
+
+        silence_output(sys.stdout)  # so the interpreter's last flush does not raise again (Python docs, SIGPIPE)
+        return EXIT_OUTPUT_CLOSED
 
 
 def _main(argv: list[str] | None) -> int:

@@ -436,6 +436,9 @@ class JobReply(Message):
     ok: bool
     reason: Text = ""
     job: JobStatus | None = None
+    # a status query of a job whose result is out gets the result too: a client that subscribed to
+    # optimizer/progress after the result went out still learns how the job ended
+    result: "JobResult | None" = None
 
 
 Pose16 = Annotated[list[float], msgspec.Meta(min_length=16, max_length=16)]

@@ -1,11 +1,15 @@
 """Crashes and faults mid-job on the whole system over Zenoh (separate processes on localhost): a kill -9
-of the bridge, a silent microcontroller (the optimizer's kill -9 and resume: test_resume.py). The stack and
+of the bridge, a silent microcontroller, a `mannequin run` client stopped by a signal or a closed pipe
+(the optimizer's kill -9 and resume: test_resume.py). The stack and
 the helpers are those of test_end_to_end.py (tests/e2e/conftest.py).
 """
 
 from __future__ import annotations
 
+import os
+import re
 import signal
+import subprocess
 import time
 
 import pytest
@@ -13,8 +17,8 @@ import pytest
 from optimizer_service.runlog import RunFolder
 from shared import messages as msg
 from shared.config import load_rig
-from tests.e2e.stack import OPEN, ask, submit
-from tests.support import wait_until
+from tests.e2e.stack import OPEN, TARGET, ask, submit
+from tests.support import ROOT, mannequin, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -76,3 +80,60 @@ def test_a_fault_mid_job_ends_it_with_the_rig_vented_within_a_bound(stack, clien
     # the finished job's state is released (service.release_job), its status is still answered
     st = wait_until(lambda: ask(client, keys, msg.JobStatusQuery(job_id=job_id)).job, 10, "the job's status")
     assert st.state == "failed" and st.actuations == res.actuations and st.steps == res.steps, st
+
+
+def _job_of(lines, measured: bool) -> str:
+    """The job id from the client's output, read up to its table's header (the job runs: its first actuation
+    is on its way) or, if ``measured``, up to its first progress row (the rig has been actuated and scanned)."""
+    job_id = ""
+    row = r"\d+\s+\d+\s+[a-z]+\s+\S+\s+\d+\.\d\d\s" if measured else r"act\s+step\s+kind"
+    for line in lines:
+        if m := re.match(r"job (\S+) accepted", line):
+            job_id = m.group(1)
+        if job_id and re.match(row, line):  # "1  0  base  0.41  2.31  ..."
+            return job_id
+    raise AssertionError(f"the client ended before {row!r} (job {job_id or 'not accepted'})")
+
+
+@pytest.mark.parametrize("how, code", [
+    ("Ctrl-C to `run | tee`", 128 + signal.SIGINT),  # the report: exited 1 and left the chest at 4 kPa
+    ("SIGTERM", 128 + signal.SIGTERM),
+    ("SIGHUP", 128 + signal.SIGHUP),
+    ("reader gone (`| head`)", 128 + signal.SIGPIPE),
+])
+def test_a_stopped_run_client_cancels_its_job_vents_the_rig_and_exits_128_plus_n(stack, client, keys, progress,
+                                                                                 tmp_path, how, code):
+    """Issue 25.4: the client that owns a job ends it safely however it is stopped, mid-job over a real stack."""
+    rig = load_rig(stack.rig_path)
+    argv = mannequin("run", TARGET, "--rig", str(stack.rig_path), "--connect", stack.endpoint, "--solver", "hybrid",
+                     "--max-steps", "1", "--initial", ",".join(f"{x:g}" for x in OPEN))
+    piped = how.endswith("| tee`")
+    if piped:  # a shell's pipeline is one process group: a terminal's Ctrl-C reaches the client and tee
+        argv = ["bash", "-c", '"$@" | tee log; exit "${PIPESTATUS[0]}"', "bash", *argv]  # the client's status
+    with open(tmp_path / "stderr", "w") as err:
+        run = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL, text=True,
+                               start_new_session=True, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)})
+        try:
+            # the two signals share one path: stopped as the job starts; the pipe's two cases once it has measured
+            job_id = _job_of(run.stdout, measured=not how.startswith("SIG"))
+            if piped:
+                os.killpg(run.pid, signal.SIGINT)
+            elif how.startswith("reader gone"):
+                run.stdout.close()
+            else:
+                run.send_signal(getattr(signal, how))
+            assert run.wait(rig.jobs.rest_timeout_s + 90) == code, (tmp_path / "stderr").read_text()[-3000:]
+        finally:
+            if run.poll() is None:
+                os.killpg(run.pid, signal.SIGKILL)
+                run.wait(10)
+    res = wait_until(lambda: progress.result(job_id), 30, "the job's result")
+    assert res.state == "cancelled" and res.reason.startswith("cancelled by request"), res.reason
+    assert res.rest.startswith("vented"), res.rest
+    sub = client.declare_subscriber(keys.bridge_state)
+    try:
+        state = msg.decode(wait_until(sub.try_recv, 10, "a bridge state").payload.to_bytes(), msg.BridgeState)
+    finally:
+        sub.undeclare()
+    assert max(state.measured_kpa) <= rig.jobs.rest_tol_kpa, state.measured_kpa
+    assert "Traceback" not in (tmp_path / "stderr").read_text()
