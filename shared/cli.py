@@ -193,7 +193,9 @@ def check_shared_options(argv: list[str]) -> str | None:
 
 def main(argv: list[str] | None = None) -> int:
     try:
-        return _main(argv)
+        code = _main(argv)
+        sys.stdout.flush()  # a pipe's block buffer goes out here, inside the handler below, not at exit
+        return code
     except KeyboardInterrupt:  # also during the subcommand's imports (open3d, zenoh: up to a second)
         return 130
     except BrokenPipeError:  # `mannequin status | head -3`: the reader went away; the rest of the output too

@@ -152,10 +152,16 @@ class OwnerStop:
         return self
 
     def uninstall(self) -> None:
-        """The previous handlers back (the streams stay guarded: output may still be buffered)."""
+        """The previous handlers and streams back (a closed one already points at /dev/null)."""
         for sig in OWNER_SIGNALS:
             if sig in self._saved:
                 signal.signal(sig, self._saved.pop(sig))
+        if "streams" in self._saved:
+            out, err = self._saved.pop("streams")
+            if isinstance(sys.stdout, _ClosedSafe):
+                sys.stdout = out
+            if isinstance(sys.stderr, _ClosedSafe):
+                sys.stderr = err
 
     def __enter__(self) -> "OwnerStop":
         return self.install()

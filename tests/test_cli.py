@@ -1,9 +1,10 @@
 """The ``mannequin`` command."""
 
+import signal
 import subprocess
 
 from shared.cli import COMMANDS, load_command
-from tests.support import ROOT, mannequin
+from tests.support import ROOT, free_tcp_port, mannequin
 
 
 def run(*args, timeout=60):
@@ -43,3 +44,22 @@ def test_ctrl_c_while_a_command_loads_is_exit_130_without_a_traceback(monkeypatc
     monkeypatch.setattr(shared.cli, "load_command", interrupted)
     assert shared.cli.main(["status"]) == 130
     assert "Traceback" not in capsys.readouterr().err
+
+
+def test_a_closed_pipe_ends_a_command_with_141_and_no_traceback():
+    """`mannequin status | head -3` ended in a BrokenPipeError traceback (issue 25.4): the reader here is gone
+    before the command writes a byte."""
+    p = subprocess.Popen(mannequin("status", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}", "--timeout", "0.5"),
+                         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p.stdout.close()
+    err = p.stderr.read()
+    assert p.wait(60) == 128 + signal.SIGPIPE, err
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
+
+
+def test_vent_with_no_stack_says_no_bridge_is_up_without_waiting_for_its_deadline():
+    """It took 31.7 s (its whole --timeout) to say no bridge answered; status knows in 2.6 s. Given 60 s, it
+    must give up on the bridge's missing liveliness token, long before (issue 25.4)."""
+    out = run("vent", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}", "--timeout", "60", timeout=40)
+    assert out.returncode == 1, out.stdout + out.stderr
+    assert "no bridge present" in out.stderr and "Traceback" not in out.stderr, out.stderr

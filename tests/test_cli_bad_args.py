@@ -6,7 +6,7 @@ the whole table takes a few seconds.
 
 from __future__ import annotations
 
-import time
+import threading
 
 import pytest
 
@@ -98,13 +98,24 @@ def test_a_remote_refusal_reads_as_a_sentence():
     assert text.startswith("max_steps: expected") and "JobSubmit" not in text and "$." not in text, text
 
 
-def test_run_without_an_optimizer_says_so_within_5_s(router, capsys):
-    t0 = time.monotonic()
-    code = main(["run", "dev_01", "--connect", router])
-    took = time.monotonic() - t0
+def test_run_without_an_optimizer_says_so_before_its_target_is_read(router, capsys, monkeypatch):
+    """The verdict comes from the look for the optimizer's token, not after reading the target (seconds for
+    a big mesh under load) nor at the job request's 30 s deadline: here the target's read never ends."""
+    import optimizer_service.targets
+
+    released = threading.Event()  # set once main returned: a run that waited for the read fails after 120 s
+
+    def endless_read(*args, **kwargs):
+        released.wait(120)
+        raise AssertionError("the run waited for its target to be read")
+
+    monkeypatch.setattr(optimizer_service.targets, "load_target", endless_read)
+    try:
+        code = main(["run", "dev_01", "--connect", router])
+    finally:
+        released.set()
     err = capsys.readouterr().err
-    assert code == 1 and "mannequin up" in err and "no optimizer" in err, err
-    assert took < 8.0, took  # 5 s to the verdict; the rest is loading the target and the session
+    assert code == 1 and "mannequin up" in err and "no optimizer" in err and "did not answer" not in err, err
 
 
 def test_status_without_services_fails_and_says_a_router_answered(router, capsys):

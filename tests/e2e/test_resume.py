@@ -6,12 +6,19 @@ localhost; the module's own stack (tests/e2e/conftest.py), so it runs beside tes
 
 from __future__ import annotations
 
+import json
+import re
+import subprocess
+
 import pytest
 
-from optimizer_service.runlog import RunFolder
+from optimizer_service.runlog import JobSpec, RunFolder
+from optimizer_service.targets import resolve_target
 from shared import messages as msg
-from tests.e2e.stack import OPEN, ask, submit
-from tests.support import wait_until
+from shared.config import load_rig
+from shared.geometry import load_mesh
+from tests.e2e.stack import OPEN, TARGET, ask, submit
+from tests.support import mannequin, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -46,3 +53,22 @@ def test_kill_9_mid_job_then_resume_repeats_no_finished_actuation(stack, client,
     # the actuations after the crash were new ones: progress after the restart starts at logged + 1
     after = [p.actuation for p in progress.of(job_id) if isinstance(p, msg.JobProgress)][-(res.actuations - logged):]
     assert after == list(range(logged + 1, res.actuations + 1)) or res.actuations == logged
+
+
+def test_a_resume_that_fails_at_once_is_reported_by_the_client_not_waited_for(stack, tmp_path):
+    """Issue 26.4: line 1 of the log cut in half; the job fails in its replay, within a moment of the
+    submit's reply, before a client that subscribed only then would hear its result. `mannequin resume`
+    reports the failure with the log's reason (it used to print "no result ... within 60 s")."""
+    rig = load_rig(stack.rig_path)
+    spec = JobSpec(job_id=f"job-damaged-{tmp_path.name[-12:]}", target_name=TARGET, solver="hybrid", max_steps=1)
+    run = RunFolder.create(tmp_path, spec, rig, load_mesh(resolve_target(TARGET)))
+    first = json.dumps({"actuation": 1, "step": 0, "kind": "base", "a_kpa": OPEN})
+    second = json.dumps({"actuation": 2, "step": 0, "kind": "probe", "a_kpa": OPEN})
+    (run.path / "actuations.jsonl").write_text(first[:len(first) // 2] + "\n" + second + "\n")
+    timeout_s = 120  # far beyond the moment the failure takes: the client must not wait it out
+    out = subprocess.run(mannequin("resume", str(run.path), "--rig", str(stack.rig_path), "--connect", stack.endpoint,
+                                   "--timeout", str(timeout_s)),
+                         capture_output=True, text=True, timeout=timeout_s + 60)
+    assert "no result" not in out.stderr, out.stderr
+    assert out.returncode == 1, out.stdout[-2000:] + out.stderr[-2000:]
+    assert re.search(r"job \S+: failed", out.stdout) and "line 1 is damaged" in out.stdout, out.stdout[-2000:]
