@@ -35,6 +35,7 @@ SPARK = "▁▂▃▄▅▆▇█"
 TREND_LEN = 30
 STALE_S = 2.0
 RATE_WINDOW_S = 5.0
+SNAPSHOT_CHECK_S = 0.25  # how often a snapshot that waits for the streams looks whether they have arrived
 
 
 def sparkline(values, lo: float, hi: float) -> str:
@@ -218,6 +219,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--refresh-hz", type=number(0.1, 60.0), default=4.0, help="redraws per second, 0.1..60")
     p.add_argument("--snapshot-after", type=number(0.0, 3600.0), metavar="S",
                    help="no live view: print one plain-text snapshot after S seconds and exit")
+    p.add_argument("--snapshot-when-streaming", action="store_true",
+                   help="with --snapshot-after: take the snapshot as soon as a bridge state and a scanner frame "
+                        "have arrived (S is then the longest it waits)")
     p.add_argument("--foxglove", type=count(0, 65535), metavar="PORT",
                    help="also serve the rig to Foxglove on ws://HOST:PORT (plots, 3D point clouds)")
     p.add_argument("--foxglove-host", default="127.0.0.1", help="address of the Foxglove server (default loopback)")
@@ -289,7 +293,12 @@ def _run(args, rig: RigConfig, stop: threading.Event, view) -> int:
         fox = f", Foxglove on ws://{args.foxglove_host}:{view.port}" if view is not None else ""
         print(f"{prog}: ready, watching {keys.all}{fox}", flush=True)
         if args.snapshot_after is not None:
-            drain(time.monotonic() + args.snapshot_after)
+            until = time.monotonic() + args.snapshot_after
+            streaming = lambda: model.state is not None and model.scanner.frames > 0  # noqa: E731
+            while time.monotonic() < until and not stop.is_set():
+                drain(min(until, time.monotonic() + SNAPSHOT_CHECK_S))
+                if args.snapshot_when_streaming and streaming():
+                    break
             print(render_text(model, now_s=time.time()), flush=True)
             return 0
         with Live(model.render(time.time()), refresh_per_second=args.refresh_hz, screen=False) as live:

@@ -167,9 +167,10 @@ def _real_stack(netlab, tmp_path, *, acl: bool, job: bool = False) -> str:
         for p in procs[1:]:
             p.wait_for(rf"mannequin {p.name}: ready", 90)
         mon = Proc(where("monitor") + mannequin("monitor", "--rig", str(rig), "--connect", ep, *zenoh_args("monitor"),
-                                                "--snapshot-after", "4"), "monitor", tmp_path)
-        procs.append(mon)
-        assert mon.popen.wait(60) == 0, mon.output
+                                                "--snapshot-after", "60", "--snapshot-when-streaming"),
+                   "monitor", tmp_path)  # the snapshot once the bridge's state and a cloud crossed (the cloud
+        procs.append(mon)  # starts only when the scanner hears of the monitor's subscriber): no fixed wait
+        assert mon.popen.wait(120) == 0, mon.output
         if acl:  # a setpoint for the real bridge: from the monitor's machine (denied), the optimizer's (accepted)
             rig_name = load_rig(rig).name
             for name in ("monitor", "optimizer"):

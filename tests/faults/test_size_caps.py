@@ -26,8 +26,11 @@ def test_the_bridges_session_drops_a_16_mb_message_and_still_gets_the_next_small
         wait_until(lambda: (sender.put(keys.bridge_estop, b"x") or True) and got, 10, "the first small message")
         got.clear()
         sender.put(keys.bridge_estop, b"\x00" * (16 << 20))
-        sender.put(keys.bridge_estop, b"\x01" * 100)
-        wait_until(lambda: 100 in got, 10, "the small message after the big one")
+        # BLOCK: under the default DROP the sender's own queue may drop the small one while the big one is
+        # still going out (zenoh #1835, docs/pitfalls.md); what is tested is that the bridge's session,
+        # having dropped the big one, still receives
+        sender.put(keys.bridge_estop, b"\x01" * 100, congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_until(lambda: 100 in got, 30, "the small message after the big one")
         assert (16 << 20) not in got and MAX_MESSAGE_BYTES["bridge"] < (16 << 20), got
 
 

@@ -307,13 +307,18 @@ def test_a_failing_source_is_reported_retried_with_back_off_and_recovers(router,
         scanner = start(mannequin("scanner", "--rig", str(rig_path), "--connect", router), "scanner", tmp_path,
                         r"mannequin scanner: ready")
         procs.append(scanner)
-        wait_until(lambda: len(events.find("source_failed")) >= 3, 20, "three failed attempts")
+        # the schedule from the service's own log: its first events may go out before this test's subscriber
+        # is routed to it (the events seen here then start at 0.4 s)
+        logged = lambda: [float(w) for w in re.findall(r"error: .*retrying in (\S+) s", scanner.output)]  # noqa: E731
+        wait_until(lambda: len(logged()) >= 3, 20, "three failed attempts in the scanner's log")
+        assert logged()[:3] == [0.2, 0.4, 0.8]  # doubling from retry_min_s
+        wait_until(lambda: len(events.find("source_failed")) >= 3, 20, "three failed attempts on scanner/events")
         fails = events.find("source_failed")
         assert "neither a folder nor a file" in fails[0].message and str(scans) in fails[0].message
-        waits = [float(re.search(r"retrying in (\S+) s", e.message).group(1)) for e in fails[:3]]
-        assert waits == [0.2, 0.4, 0.8]  # doubling from retry_min_s
-        gaps_s = np.diff([e.stamp_ns for e in fails[:3]]) / 1e9
-        assert (gaps_s >= np.array(waits[:2]) * 0.9).all()
+        # each attempt waited at least what its event announced (consecutive events: only the first may be missed)
+        waits = [float(re.search(r"retrying in (\S+) s", e.message).group(1)) for e in fails]
+        gaps_s = np.diff([e.stamp_ns for e in fails]) / 1e9
+        assert (gaps_s >= np.array(waits[:-1]) * 0.9).all(), (waits, gaps_s)
         st = client.status(session, keys).info  # answering while the source is down
         assert st["state"] == "retrying" and "neither a folder" in st["last_error"]
         r = client.capture(session, keys, timeout_s=0.3)
