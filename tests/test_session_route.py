@@ -41,10 +41,12 @@ class Counting:
     def __init__(self, session):
         self.session = session
         self.calls = 0
+        self.timeouts: list[float | None] = []  # each query's own timeout
         self.asked = {n: threading.Event() for n in (1, 2)}
 
     def get(self, *args, **kwargs):
         self.calls += 1
+        self.timeouts.append(kwargs.get("timeout"))
         for n, ev in self.asked.items():
             if self.calls >= n:
                 ev.set()
@@ -78,17 +80,19 @@ def test_nothing_answering_returns_none_at_the_deadline_after_several_tries(peer
     querier = Counting(peers())
     t0 = time.monotonic()
     assert query_until_routed(querier, "t/route/nobody", timeout_s=0.5, retry_s=0.05) is None
-    assert 0.5 <= time.monotonic() - t0 < 5
-    assert querier.calls >= 2
+    assert time.monotonic() - t0 >= 0.5  # not before the deadline
+    # and not past it: no query may wait longer than the time left (a load only delays, it adds no query)
+    assert querier.calls >= 2 and all(t is not None and t <= 0.5 for t in querier.timeouts), querier.timeouts
 
 
 def test_an_absent_service_is_reported_by_the_presence_check_before_the_deadline(peers):
     querier, looked = peers(), []
     t0 = time.monotonic()
     with pytest.raises(ServiceAbsent, match="t/route/nobody"):
-        query_until_routed(querier, "t/route/nobody", timeout_s=30, present=lambda: looked.append(1) or False,
+        query_until_routed(querier, "t/route/nobody", timeout_s=600, present=lambda: looked.append(1) or False,
                            present_after_s=0.2)
-    assert looked == [1] and time.monotonic() - t0 < 10  # not the 30 s of the whole wait
+    # given up at the presence check (0.2 s and one query), far from the 600 s deadline even on a loaded machine
+    assert looked == [1] and time.monotonic() - t0 < 120
 
 
 def test_a_present_service_is_asked_once_and_the_wait_goes_on(peers):

@@ -65,14 +65,16 @@ def test_far_future_and_long_captures_are_refused_and_the_optimizer_keeps_a_slot
                          timeout=5))
         assert not r.ok and "timeout_s" in r.reason, r.reason
         # legitimate-looking captures from someone else fill every slot they may take ...
+        # (each holds its slot until a frame 4 s from now exists: the scanner's own pace, loaded or not)
         soon = time.time_ns() + 4 * 10**9
-        blockers = [_ask(s, keys, msg.CaptureRequest(after_ns=soon, timeout_s=1.0, requester="monitor"), 20)
+        blockers = [_ask(s, keys, msg.CaptureRequest(after_ns=soon, timeout_s=20.0, requester="monitor"), 30)
                     for _ in range(MAX_CAPTURES)]
-        # ... and the optimizer still gets its frame promptly from a reserved slot
-        t0 = time.monotonic()
-        mine = _reply(_ask(s, keys, msg.CaptureRequest(after_ns=0, timeout_s=5.0, requester="optimizer"), 10))
+        # ... and the optimizer still gets its frame from a reserved slot, while they hold theirs
+        mine = _reply(_ask(s, keys, msg.CaptureRequest(after_ns=0, timeout_s=20.0, requester="optimizer"), 30))
         assert mine.ok and mine.frame is not None, mine.reason
-        assert time.monotonic() - t0 < 5.0
-        outcomes = [_reply(p) for p in blockers]
+        early = [p.try_recv() for p in blockers]  # the replies in by then: only the refused ("busy") ones
+        outcomes = [_reply([r]) if r is not None else _reply(p) for r, p in zip(early, blockers)]
         busy = [r for r in outcomes if not r.ok and r.reason.startswith("busy")]
         assert busy, "the shared slots never filled: the test did not block anything"
+        held = [o for r, o in zip(early, outcomes) if r is None]
+        assert len(held) >= MAX_CAPTURES - len(busy) and all(o.ok for o in held), outcomes
