@@ -189,7 +189,10 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
             if sample is None:
                 if now >= ask_at:
                     ask_at = now + STATUS_POLL_S
-                    reply = _job_status(session, keys, job_id)
+                    try:
+                        reply = _job_status(session, keys, job_id)
+                    except MannequinError:  # busy with a long request: asked again later (a crash: `presence`)
+                        reply = msg.JobReply(ok=True)
                     if not reply.ok:  # the service knows a newer job only: this one ended long ago
                         raise MannequinError(f"job {job_id}: {plain_reason(reply.reason)}"
                                              + (f" (its report: {run_dir}/result.json)" if run_dir else ""))

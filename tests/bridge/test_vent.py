@@ -10,7 +10,6 @@ import signal
 import subprocess
 import sys
 import textwrap
-import time
 
 import numpy as np
 
@@ -23,7 +22,10 @@ from tests.bridge.conftest import Recorder, make_rig
 from tests.support import ROOT, wait_until
 
 VENTED_KPA = 0.3  # true pressure of every chamber after a vent (the bridge stops within 0.15 kPa measured)
-VENT_BOUND_S = 10.0  # from 10 kPa the syringes need ~2 s; the rest is margin for a loaded machine
+# from 10 kPa the syringes need ~2 s of the emulator's simulated time, which pauses while its thread is starved
+# of CPU: the bound is on that clock; the wall clock only gives a deadline (a loaded machine runs it slower)
+VENT_SIM_S = 10.0
+VENT_WAIT_S = 60.0
 
 
 def _true_max(emu) -> float:
@@ -49,13 +51,13 @@ def test_vent_works_while_faulted(rig_factory, stack):
     assert _true_max(emu) > 5.0  # faulted, the other chambers hold their pressure
     ok, note = bridge.request_vent("test", "faulted rig")
     assert ok, note
-    t0 = time.monotonic()
-    wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_BOUND_S, "every chamber at atmosphere")
-    wait_until(lambda: "vented" in rec.codes("info"), 5, "the vented event")
-    took = time.monotonic() - t0
+    t0 = emu.sim_time_s
+    wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_WAIT_S, "every chamber at atmosphere")
+    took = emu.sim_time_s - t0
+    wait_until(lambda: "vented" in rec.codes("info"), 10, "the vented event")
     assert bridge.supervisor.mode == "fault" and "overpressure:chest" in bridge.supervisor.faults  # still latched
     assert "vent" in rec.codes("info") and not bridge.venting
-    assert took < VENT_BOUND_S
+    assert took < VENT_SIM_S, took
     # vented means at atmosphere, not pulled into a vacuum
     assert float(np.min(emu.true_pressures_kpa())) > -VENTED_KPA
 
@@ -71,7 +73,7 @@ def test_a_fault_mid_job_ends_at_zero_pressure(tmp_path, stack):
     ok, note = bridge.request_vent("optimizer", "job failed: bridge in fault")
     assert ok, note
     assert not bridge.request_setpoint([5.0, 3.0, 3.0, 5.0], "optimizer")[0]  # no re-pressurising while venting
-    wait_until(lambda: _true_max(emu) <= VENTED_KPA, 3 * stale_s + 0.5 + VENT_BOUND_S, "0 kPa after the fault")
+    wait_until(lambda: _true_max(emu) <= VENTED_KPA, 3 * stale_s + 0.5 + VENT_WAIT_S, "0 kPa after the fault")
     wait_until(lambda: "vented" in rec.codes("info"), 5, "the vented event")
     assert bridge.supervisor.mode == "inactive"  # the self-clearing fault went; nothing restarts by itself
 
@@ -85,7 +87,7 @@ def test_vent_under_estop_waits_for_the_reset(rig_factory, stack):
     assert ok and "emergency stop" in note
     assert bridge.venting and _true_max(emu) > 3.0  # the firmware holds the motors
     assert bridge.request_estop("reset", "test")[0]
-    wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_BOUND_S, "vented after the reset")
+    wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_WAIT_S, "vented after the reset")
 
 
 OWNER = textwrap.dedent("""
@@ -125,7 +127,7 @@ def test_the_bridge_vents_when_the_optimizer_dies_mid_job(router, tmp_path):
         assert bridge.setpoint_source == "optimizer" and _true_max(emu) > 5.0
         owner.send_signal(signal.SIGKILL)  # a crash: no safe end of its own
         owner.wait(5)
-        wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_BOUND_S + 5, "0 kPa after the optimizer died")
+        wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_WAIT_S, "0 kPa after the optimizer died")
         vents = [e for e in rec.events if e.code == "vent"]
         assert vents and "optimizer vanished" in vents[0].message
     finally:

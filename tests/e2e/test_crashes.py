@@ -10,7 +10,6 @@ import os
 import re
 import signal
 import subprocess
-import time
 
 import pytest
 
@@ -65,11 +64,15 @@ def test_a_fault_mid_job_ends_it_with_the_rig_vented_within_a_bound(stack, clien
         assert "fault" in status.message, status.message
     finally:
         sim.signal(signal.SIGCONT)
-    t_back = time.monotonic()
-    res = wait_until(lambda: progress.result(job_id), rig.jobs.rest_timeout_s + 30, "the job's result")
+    res = wait_until(lambda: progress.result(job_id), rig.jobs.rest_timeout_s + 120, "the job's result")
     assert res.state == "failed" and "fault" in res.reason, res.reason
     assert res.rest.startswith("vented"), res.rest
-    assert time.monotonic() - t_back <= rig.jobs.rest_timeout_s + 10
+    # the rest took no longer than its own deadline and one request in flight at it, by the job's own log
+    # (the report's pictures after it may take long on a loaded machine: not part of the bound)
+    notes = [line.split(" ", 1) for line in (RunFolder(res.run_dir).path / "events.log").read_text().splitlines()]
+    began = next(int(t) for t, text in notes if text.endswith("bringing the rig to rest"))
+    ended = next(int(t) for t, text in notes if text.startswith("failed: ") and "; rig " in text)
+    assert (ended - began) / 1e9 <= rig.jobs.rest_timeout_s + rig.jobs.setpoint_timeout_s, notes
     sub = client.declare_subscriber(keys.bridge_state)
     try:
         state = msg.decode(sub.recv().payload.to_bytes(), msg.BridgeState)

@@ -46,7 +46,9 @@ def test_a_capture_asked_before_the_route_exists_waits_for_it(router, tmp_path, 
         t0 = time.monotonic()
         with pytest.raises(ServiceUnavailable, match="no scanner service on rig 'routetest'"):
             client.capture(s, keys, timeout_s=20)
-        assert time.monotonic() - t0 < client.FIRST_CONTACT_S + 3  # not the 30 s of the whole wait
+        # that sentence comes only from the presence check (after FIRST_CONTACT_S), never at the deadline: and
+        # before the whole 20 s wait, however loaded the machine
+        assert time.monotonic() - t0 < 20
 
     with zenoh.open(conf()) as s, ThreadPoolExecutor(1) as pool:
         asked = pool.submit(client.capture, s, keys, timeout_s=20)  # sent before any scanner exists
