@@ -117,8 +117,9 @@ def test_a_stopped_run_client_cancels_its_job_vents_the_rig_and_exits_128_plus_n
         run = subprocess.Popen(argv, stdout=subprocess.PIPE, stderr=err, stdin=subprocess.DEVNULL, text=True,
                                start_new_session=True, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(ROOT)})
         try:
-            # the two signals share one path: stopped as the job starts; the pipe's two cases once it has measured
-            job_id = _job_of(run.stdout, measured=not how.startswith("SIG"))
+            # the reported case once the rig has been actuated and scanned; the others as the job starts (the
+            # reader gone before the client writes again: noticed on the pipe itself, not on a failed write)
+            job_id = _job_of(run.stdout, measured=piped)
             if piped:
                 os.killpg(run.pid, signal.SIGINT)
             elif how.startswith("reader gone"):
