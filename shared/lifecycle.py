@@ -50,7 +50,7 @@ def silence_output(stream) -> None:
         os.close(devnull)
 
 
-class _ClosedSafe:
+class ClosedSafeStream:
     """A text stream whose writes and flushes report a closed reader to ``on_closed`` instead of raising."""
 
     def __init__(self, stream, on_closed: Callable[[], None]):
@@ -147,8 +147,8 @@ class OwnerStop:
         for sig in OWNER_SIGNALS:
             self._saved[sig] = signal.signal(sig, self._on_signal)
         self._saved["streams"] = (sys.stdout, sys.stderr)
-        sys.stdout = _ClosedSafe(sys.stdout, self.output_closed)
-        sys.stderr = _ClosedSafe(sys.stderr, self.output_closed)
+        sys.stdout = ClosedSafeStream(sys.stdout, self.output_closed)
+        sys.stderr = ClosedSafeStream(sys.stderr, self.output_closed)
         return self
 
     def uninstall(self) -> None:
@@ -158,9 +158,9 @@ class OwnerStop:
                 signal.signal(sig, self._saved.pop(sig))
         if "streams" in self._saved:
             out, err = self._saved.pop("streams")
-            if isinstance(sys.stdout, _ClosedSafe):
+            if isinstance(sys.stdout, ClosedSafeStream):
                 sys.stdout = out
-            if isinstance(sys.stderr, _ClosedSafe):
+            if isinstance(sys.stderr, ClosedSafeStream):
                 sys.stderr = err
 
     def __enter__(self) -> "OwnerStop":
