@@ -13,7 +13,7 @@ import threading
 from shared.config import RigConfig
 
 from .openpneu import OpenPneuCodec, Targets
-from .transport import SerialLink
+from .transport import SerialLink, write_all
 
 WATCHDOG_POLL_S = 0.01
 
@@ -56,7 +56,7 @@ class OpenPneuLink(SerialLink):
                 if port is None:
                     continue
                 try:
-                    port.write(wire)
+                    write_all(port, wire, self.cfg.write_timeout_s)
                 except Exception as exc:  # the reader thread sees the same failure and reconnects
                     self.last_error = f"watchdog write failed: {exc}"
 

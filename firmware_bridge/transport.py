@@ -4,10 +4,19 @@ Like pyserial's ``threaded.ReaderThread`` one thread owns reading; a port error 
 port, counts a disconnect and the thread reopens ``port`` every ``reconnect_s`` (a symlink that points
 at a new pty, a USB device that re-enumerates under the same name). Frames go into a bounded deque the
 control loop drains each tick; a full deque drops the oldest (counted).
+
+Writes go through :func:`write_all`, not pyserial's ``Serial.write``: pyserial 3.5 compares its write
+timeout with the clock *after* a complete ``os.write``, so a writer held off the CPU or the GIL for
+longer than the timeout was told "Write timeout" for bytes that had all gone out (issue 25). What the
+timeout is for is a line that takes no bytes (a stalled adapter, a far end that stopped reading until
+the buffer filled): ``write_all`` faults only when the kernel itself saw the port not writable for
+``[serial] write_timeout_s`` (a ``select`` that timed out), which a scheduling stall cannot fake.
 """
 
 from __future__ import annotations
 
+import os
+import select
 import threading
 import time
 from collections import deque
@@ -19,6 +28,42 @@ from shared.config import SerialConfig
 from . import protocol as p
 
 RX_QUEUE_FRAMES = 256
+
+
+def _raw_fd(port) -> int | None:
+    """The non-blocking file descriptor under ``port`` (a device or pty), or None (a pyserial URL)."""
+    try:
+        fd = port.fileno()
+    except (AttributeError, OSError, ValueError):  # loop://, socket://: no fd of a serial device
+        return None
+    return fd if isinstance(fd, int) and not os.get_blocking(fd) else None
+
+
+def write_all(port, data: bytes, stall_s: float) -> None:
+    """Write every byte of ``data``; ``SerialTimeoutException`` only if the line took no byte for ``stall_s``.
+
+    Progress is judged by the kernel: a short write or EAGAIN waits in ``select`` for the port to take
+    bytes again, and only a ``select`` that ran out is a stall. A thread delayed after (or between) its
+    writes is not. Ports without a device fd (pyserial URLs) use their own ``write``.
+    """
+    fd = _raw_fd(port)
+    if fd is None:
+        port.write(data)
+        return
+    view = memoryview(data)
+    total = len(view)
+    while view:
+        try:
+            n = os.write(fd, view)
+        except BlockingIOError:
+            n = 0
+        if n:
+            view = view[n:]
+            continue
+        _, ready, _ = select.select([], [fd], [], stall_s)
+        if not ready:
+            raise serial.SerialTimeoutException(f"line stalled: it took no byte for {stall_s * 1e3:.0f} ms "
+                                                f"({total - len(view)} of {total} bytes written)")
 
 
 class SerialLink:
@@ -74,7 +119,7 @@ class SerialLink:
                 return False
             wire = self.encoder.encode(message)
             try:
-                port.write(wire)
+                write_all(port, wire, self.cfg.write_timeout_s)
                 self.frames_sent += 1
                 return True
             except (serial.SerialException, serial.SerialTimeoutException, OSError, TypeError) as exc:
