@@ -266,7 +266,10 @@ def _device_via_bridge(rig, session, keys, timeout_s) -> tuple[Check, DeviceRead
     if states:
         kpa = np.mean([s.measured_kpa for s in states], axis=0)
         reading = DeviceReading(kpa, _counts(rig, kpa), np.asarray(states[-1].setpoint_kpa), mode, skews)
-    return _device_check(rig, fw, mode, info.get("faults", {}), "the running bridge",
+    faults = dict(info.get("faults", {}))
+    if info.get("waiting"):  # no fault while the port has never opened: what it waits for says why
+        faults["waiting"] = info["waiting"]
+    return _device_check(rig, fw, mode, faults, "the running bridge",
                          (info.get("link") or {}).get("board_address")), reading
 
 

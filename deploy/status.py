@@ -57,7 +57,8 @@ def health_line(service: str, info: dict) -> str:
     if service == "bridge":
         faults = ", ".join(info.get("faults", {})) or "none"
         sp = info.get("setpoint_kpa") or []
-        return f"mode {info.get('mode')}, faults {faults}, setpoint {[round(x, 2) for x in sp]} kPa"
+        line = f"mode {info.get('mode')}, faults {faults}, setpoint {[round(x, 2) for x in sp]} kPa"
+        return line + (f" ({info['waiting']})" if info.get("waiting") else "")
     if service == "scanner":
         if info.get("watched") is False:  # the live cloud is processed only for a subscriber
             rate = f"{info.get('rate_hz', 0):g} Hz, live cloud idle (no subscriber; captures answered)"

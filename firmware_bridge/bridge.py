@@ -71,6 +71,7 @@ class Bridge:
         self.info: p.Info | None = None
         self._gen = -1
         self._handshake = "hello"  # hello → config → done
+        self._waiting_reason = ""  # the open error last reported while waiting for the device
         self._last_handshake_send = -1e9
         self._config_seq: int | None = None
         self._estop_sent_seq: int | None = None
@@ -162,6 +163,7 @@ class Bridge:
                 "watchdog_ms": self.info.watchdog_ms}
             j = np.asarray(self.jitter_s) if self.jitter_s else np.zeros(1)
             return {"mode": self.supervisor.mode, "faults": dict(self.supervisor.faults), "firmware": info,
+                    "waiting": self.supervisor.waiting,
                     "rate_hz": self.rig.control.rate_hz, "chambers": self.rig.chamber_names,
                     "port": self.rig.serial.port, "link": self.link.stats(), "counters": dict(self.counters),
                     "tick_late_ms": {"p50": float(np.percentile(j, 50) * 1e3), "p99": float(np.percentile(j, 99) * 1e3),
@@ -254,12 +256,20 @@ class Bridge:
         return vent_duty(self.measured, sup.vent_duty)
 
     def _link_housekeeping(self, now_s: float) -> None:
+        """Handshake on every new connection; a link that was open and went away is ``link_lost``.
+
+        A port that never opened yet is no fault: the bridge waits for the device (``unconfigured``,
+        saying so once per distinct reason), as at a stack's start before the emulator made its pty.
+        """
         sup, link = self.supervisor, self.link
-        sup.set_condition("link_lost", not link.connected,
+        sup.set_condition("link_lost", not link.connected and link.generation > 0,
                           f"serial link to {self.rig.serial.port} lost: {link.last_error or 'not open'}")
         if not link.connected:
             sup.link_configured(False)
+            if link.generation == 0:
+                self._waiting_for_device()
             return
+        sup.set_waiting("")
         if link.generation != self._gen:  # a new connection: handshake again
             self._gen = link.generation
             self._handshake = "hello"
@@ -283,6 +293,15 @@ class Bridge:
             self._estop_sent_value = sup.estop
             self.link.send(p.Estop(sup.estop))
             self._estop_last_send = now_s
+
+    def _waiting_for_device(self) -> None:
+        why = self.link.last_error if self.link.started else ""
+        text = f"waiting for the device on {self.rig.serial.port}" + (f" ({why})" if why else "") + \
+            f"; trying every {self.rig.serial.reconnect_s:g} s"
+        if why and why != self._waiting_reason:  # the reader thread has tried the port at least once
+            self._waiting_reason = why
+            self._emit_later(SafetyEvent("info", "waiting_for_device", text))
+        self.supervisor.set_waiting(text)
 
     def _drain(self) -> list[p.SensorReport]:
         sup = self.supervisor

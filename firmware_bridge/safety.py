@@ -1,6 +1,7 @@
 """The safety supervisor: lifecycle modes, faults and the duty that is actually allowed, independent of the PID.
 
-Lifecycle after ros2_control's hardware components: ``unconfigured`` (no firmware handshake yet) →
+Lifecycle after ros2_control's hardware components: ``unconfigured`` (no firmware handshake yet; while the
+port has never opened the bridge is waiting for the device, which is no fault) →
 ``inactive`` (link up, states readable, motors stopped) → ``active`` (a setpoint was accepted, the PID
 drives the motors). ``fault`` and ``estop`` are separate states; entering either leaves ``active`` and
 stops the motors (or vents an over-pressured chamber). Pure: the bridge feeds it facts each tick.
@@ -14,7 +15,7 @@ Faults and how they clear:
 - ``overpressure:<chamber>`` (measured > hard_max_kpa): latched; that chamber vents while above its
   max_kpa; cleared by an explicit reset once every chamber is below its hard maximum.
 - ``estop``: latched; cleared by an explicit reset.
-- ``link_lost``, ``stale_reports``, ``crc_storm``, ``firmware_watchdog``, ``firmware:...``: clear by
+- ``link_lost`` (a link that was open went away), ``stale_reports``, ``crc_storm``, ``firmware_watchdog``, ``firmware:...``: clear by
   themselves when the condition goes away; the bridge then comes back ``inactive`` (a new setpoint
   is needed to move again, so nothing restarts on its own after a link failure).
 """
@@ -65,6 +66,7 @@ class Supervisor:
         self.active = False
         self.estop = False
         self.faults: dict[str, str] = {}
+        self.waiting = ""  # what an unconfigured bridge waits for (a device not there yet), "" if nothing
         self._events: list[SafetyEvent] = []
         self._last_mode = self.mode
 
@@ -118,6 +120,10 @@ class Supervisor:
             self.active = False
         self.configured = ok
 
+    def set_waiting(self, text: str) -> None:
+        """What the bridge waits for before its first handshake (no fault: the device has not appeared yet)."""
+        self.waiting = text
+
     # -- setpoints ----------------------------------------------------------------------------------
     def check_setpoint(self, pressure_kpa) -> tuple[bool, str]:
         """Accept (True, "") or reject with the reason; never clamps."""
@@ -128,6 +134,8 @@ class Supervisor:
         mode = self.mode
         if mode in ("estop", "fault", "unconfigured"):
             why = "; ".join(f"{k}: {v}" for k, v in self.faults.items()) if self.faults else ""
+            if mode == "unconfigured" and self.waiting:
+                why = self.waiting
             return False, f"bridge is {mode}" + (f" ({why})" if why else "") + ", setpoint not applied"
         return True, ""
 

@@ -152,6 +152,39 @@ def test_port_closed_and_reopened_reconnects(rig_factory, stack):
     wait_until(lambda: "link_lost" in rec.codes("fault_cleared"), 2, "fault-cleared event")
 
 
+def test_a_port_that_has_not_appeared_yet_is_waited_for_and_a_link_that_was_up_faults_at_once(rig_factory):
+    """At a stack's start the bridge opens its port before the emulator has made the pty: that is
+    ``unconfigured``, waiting for the device (said once, in its log), not ``link_lost``."""
+    from firmware_bridge.bridge import Bridge
+    from simulation.openpneu_emulator import make_emulator
+    from tests.bridge.conftest import Recorder
+
+    rig = rig_factory(time_scale=2.0)
+    rec = Recorder()
+    bridge = Bridge(rig, on_state=rec.state, on_event=rec.event).start()
+    emu = None
+    try:
+        wait_until(lambda: "waiting_for_device" in rec.codes("info"), 5, "the waiting-for-the-device line")
+        n = len(rec.states)
+        wait_until(lambda: len(rec.states) > n + 10, 5, "ten more ticks without the port")
+        assert bridge.supervisor.mode == "unconfigured" and not bridge.supervisor.faults
+        said = [e.message for e in list(rec.events) if e.code == "waiting_for_device"]
+        assert len(said) == 1 and rig.serial.port in said[0] and "No such file" in said[0], said
+        ok, why, _ = bridge.request_setpoint([1.0] * 4)
+        assert not ok and "unconfigured (waiting for the device on" in why, why
+        assert bridge.status()["waiting"].startswith("waiting for the device on")
+        emu = make_emulator(rig).start()
+        wait_until(lambda: bridge.supervisor.mode == "inactive", 10, "the handshake once the pty is there")
+        assert rec.codes("fault") == [] and all(s.mode != "fault" for s in list(rec.states))
+        assert bridge.status()["waiting"] == ""
+        emu.close_port()
+        wait_until(lambda: "link_lost" in bridge.supervisor.faults, 2, "link-lost fault of a link that was up")
+    finally:
+        bridge.stop()
+        if emu is not None:
+            emu.stop()
+
+
 def test_noisy_line_is_counted_and_the_loop_keeps_control(rig_factory, stack):
     emu, bridge, rec = stack(rig_factory(time_scale=2.0))
     emu.corrupt_bytes(0.002)
