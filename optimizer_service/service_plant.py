@@ -4,7 +4,11 @@ One actuation = an acknowledged ``bridge/setpoint`` query (a rejection is an err
 then the bridge's settled signal on ``bridge/state``, then captures on ``scanner/capture`` until two
 consecutive scans agree (the skin lags the pressures), and the last fused capture is the measurement.
 A missing service is noticed by its liveliness token and named; a scanner that vanishes pauses the
-actuation until it is back (up to ``[jobs].pause_timeout_s``); a bridge fault or estop ends it.
+actuation until it is back (up to ``[jobs].pause_timeout_s``). A bridge fault that clears by itself
+(``link_lost``, ``stale_reports``, ...) while the rig settles or is scanned spoils that scan only: the
+actuation waits for the bridge to come back (up to ``pause_timeout_s``), commands the setpoint again,
+re-settles and re-scans, at most :data:`FAULT_REDOS` times. An emergency stop, a latched fault
+(over-pressure) or a fault that does not clear ends it, with the bridge's own text of the fault.
 """
 
 from __future__ import annotations
@@ -24,10 +28,14 @@ from shared.keys import Keys
 from shared.session import services_present
 from shared.units import now_ns
 
+from firmware_bridge.safety import LATCHED_PREFIXES
+
 from .plant import Measurement, Plant, PlantError
 from .sampling import Sampler, SamplingError
 
 REQUIRED_SERVICES = ("bridge", "scanner")
+FAULT_REDOS = 3  # a self-clearing bridge fault during settle or scan: wait, re-command, re-scan at most this often
+FAULT_TEXT_WAIT_S = 1.0  # a fault's text comes on bridge/events, maybe just after the state naming it
 
 
 class RigFault(PlantError):
@@ -36,6 +44,14 @@ class RigFault(PlantError):
 
 class _BridgeChanged(Exception):
     """The bridge's liveliness token went or came back during an actuation (internal to ServicePlant)."""
+
+
+class _FaultCleared(Exception):
+    """A self-clearing bridge fault spoiled this settle or scan (internal: _actuate waits it out, redoes it)."""
+
+    def __init__(self, state: msg.BridgeState, during: str):
+        super().__init__(during)
+        self.state, self.during = state, during
 
 
 class _Venting(PlantError):
@@ -67,6 +83,8 @@ class ServicePlant(Plant):
         self.bad_states = 0  # bridge/state payloads that did not decode (skipped, counted)
         # bridge/state arrives at the control rate: the callback only decodes and stores (no Zenoh calls)
         self._sub = session.declare_subscriber(self.keys.bridge_state, self._on_state)
+        self._fault_text: dict[str, str] = {}  # fault code → the bridge's own message of its last fault event
+        self._events_sub = session.declare_subscriber(self.keys.bridge_events, self._on_event)
         self.last_state: msg.BridgeState | None = None
         # the bridge's presence: every loss or return of its liveliness token counts as a change
         self._bridge_present: bool | None = None
@@ -86,6 +104,64 @@ class ServicePlant(Plant):
             if state.mode in ("fault", "estop") and self._fault_seen is None:
                 self._fault_seen = state  # kept until the actuation asks: a fault that clears still counts
             self._state_cond.notify_all()
+
+    def _on_event(self, sample) -> None:
+        try:
+            event = msg.decode(sample.payload.to_bytes(), msg.Event)
+        except PayloadError:
+            return
+        if event.kind == "fault":
+            with self._state_cond:
+                self._fault_text[event.code] = event.message
+                self._state_cond.notify_all()
+
+    def _fault_words(self, state: msg.BridgeState) -> str:
+        """The state's faults with the bridge's own text of each ("link_lost: serial link ... lost: ...")."""
+        codes = list(state.faults) or (["estop"] if state.mode == "estop" else [])
+        if not codes:
+            return "no fault named"
+        deadline = time.monotonic() + FAULT_TEXT_WAIT_S
+        with self._state_cond:
+            while any(c not in self._fault_text for c in codes) and time.monotonic() < deadline:
+                self._state_cond.wait(max(deadline - time.monotonic(), 0.0))
+            return "; ".join(f"{c}: {self._fault_text[c]}" if c in self._fault_text else c for c in codes)
+
+    @staticmethod
+    def _clears_by_itself(state: msg.BridgeState) -> bool:
+        """A fault the bridge leaves by itself when its cause goes (not an estop, not a latched fault)."""
+        return state.mode == "fault" and bool(state.faults) and \
+            not any(c.startswith(LATCHED_PREFIXES) for c in state.faults)
+
+    def _fault_during(self, state: msg.BridgeState, during: str, then: str = "") -> Exception:
+        """_FaultCleared for a fault that clears by itself (to be waited out), else the RigFault that ends the job."""
+        if self._clears_by_itself(state):
+            return _FaultCleared(state, during)
+        return RigFault(f"bridge went into {state.mode} {during} ({self._fault_words(state)}){then}")
+
+    def _wait_fault_cleared(self, fault: _FaultCleared, changes: int) -> None:
+        """Wait (up to ``pause_timeout_s``) until the bridge is back without faults; RigFault if it is not."""
+        self.on_wait(f"bridge fault {fault.during} ({self._fault_words(fault.state)}): waiting for it to clear")
+        deadline = time.monotonic() + self.cfg.pause_timeout_s
+        with self._state_cond:
+            while True:
+                if self.bridge_changes != changes:
+                    raise _BridgeChanged()
+                s = self._state
+                if s is not None and s.stamp_ns >= fault.state.stamp_ns:
+                    if s.mode in ("inactive", "active") and not s.faults:
+                        return
+                    if s.mode != "unconfigured" and not self._clears_by_itself(s):
+                        then = f"then went into {s.mode}"  # an emergency stop or a latched fault meanwhile
+                        break
+                if self.should_stop():
+                    raise PlantError("stopped while waiting for a bridge fault to clear")
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    then = f"did not come back within {self.cfg.pause_timeout_s:g} s"
+                    break
+                self._state_cond.wait(min(left, 0.25))
+        raise RigFault(f"bridge went into fault {fault.during} ({self._fault_words(fault.state)}) and {then} "
+                       f"(now {s.mode}: {self._fault_words(s)})")
 
     def _on_bridge_token(self, sample) -> None:
         present = sample.kind == zenoh.SampleKind.PUT
@@ -112,7 +188,8 @@ class ServicePlant(Plant):
                 self._state_cond.wait(min(left, 0.25))
 
     def _wait_state(self, predicate, timeout_s: float, what: str, changes: int | None = None) -> msg.BridgeState:
-        """The first state that satisfies ``predicate``; _BridgeChanged if the bridge went or came meanwhile."""
+        """The first state that satisfies ``predicate``; _BridgeChanged if the bridge went or came meanwhile,
+        _FaultCleared for a self-clearing fault, RigFault for an emergency stop or a latched fault."""
         deadline = time.monotonic() + timeout_s
         with self._state_cond:
             while True:
@@ -121,7 +198,7 @@ class ServicePlant(Plant):
                 s = self._state
                 if s is not None:
                     if s.mode in ("fault", "estop"):
-                        raise RigFault(f"bridge is in {s.mode}: {', '.join(s.faults) or 'no fault named'}")
+                        raise self._fault_during(s, f"while waiting for {what}")
                     if predicate(s):
                         return s
                 if self.should_stop():
@@ -136,18 +213,27 @@ class ServicePlant(Plant):
 
     # -- one actuation ----------------------------------------------------------------------------------
     def _actuate(self, a_kpa: np.ndarray) -> Measurement:
-        """Command, settle, scan; if the bridge vanished or restarted meanwhile, pause, re-apply and re-settle.
+        """Command, settle, scan; if the bridge vanished or restarted meanwhile, pause, re-apply and re-settle;
+        if it went into a fault that clears by itself, wait it out, re-apply, re-settle and re-scan.
 
         A scan counts only if the same bridge held the setpoint from the command to the scan: after a
         bridge crash the firmware watchdog stops the motors and a new bridge starts at rest, so the rig
-        is no longer where the solver believes.
+        is no longer where the solver believes; after a fault the motors were stopped likewise.
         """
+        at = f"at {np.round(a_kpa, 3).tolist()} kPa"
         recovering = False
+        fault: _FaultCleared | None = None  # the fault to wait out before the actuation is redone
+        redos = 0
         while True:
             changes = self.bridge_changes
             try:
                 self._wait_bridge()
                 changes = self.bridge_changes
+                if fault is not None:
+                    self._wait_fault_cleared(fault, changes)
+                    self.on_wait(f"bridge fault cleared: re-applying {np.round(a_kpa, 3).tolist()} kPa, re-settling "
+                                 f"and re-scanning (redo {redos} of {FAULT_REDOS})")
+                    fault = None
                 if recovering:
                     self._recommand(a_kpa, changes)
                 else:
@@ -156,23 +242,35 @@ class ServicePlant(Plant):
                 t_cmd = now_ns()
                 state = self._wait_state(
                     lambda s: s.stamp_ns >= t_cmd and s.settled and np.allclose(s.setpoint_kpa, a_kpa, atol=1e-6),
-                    self.cfg.settle_timeout_s, f"the bridge to settle at {np.round(a_kpa, 3).tolist()} kPa", changes)
+                    self.cfg.settle_timeout_s, f"the bridge to settle {at}", changes)
                 frame = self._settled_scan(state.stamp_ns)
                 if self.bridge_changes != changes:
                     raise _BridgeChanged()
-                fault = self._take_fault()
-                if fault is not None:  # the bridge faulted after it settled, while the scan was taken
-                    raise RigFault(f"bridge went into {fault.mode} during the scan at {np.round(a_kpa, 3).tolist()} kPa "
-                                   f"({', '.join(fault.faults) or 'no fault named'}); the scan does not count")
+                seen = self._take_fault()
+                if seen is not None:  # the bridge faulted after it settled, while the scan was taken
+                    raise self._fault_during(seen, f"during the scan {at}", "; the scan does not count")
+            except _FaultCleared as exc:
+                redos += 1
+                if redos > FAULT_REDOS:
+                    raise RigFault(f"bridge went into fault {exc.during} ({self._fault_words(exc.state)}); the scan does "
+                                   f"not count, and it had already been redone {FAULT_REDOS} times after such "
+                                   "faults") from None
+                fault = exc
+                continue
             except _BridgeChanged:
                 recovering = True
-                self.on_wait(f"the bridge went away or restarted during the actuation at "
-                             f"{np.round(a_kpa, 3).tolist()} kPa: pausing, then re-applying it and re-settling "
-                             "before the scan counts")
+                self.on_wait(f"the bridge went away or restarted during the actuation {at}: pausing, then "
+                             "re-applying it and re-settling before the scan counts")
                 continue
-            except (PlantError, ServiceUnavailable):
+            except (PlantError, ServiceUnavailable) as exc:
                 if self.bridge_changes != changes:  # the failure is the bridge going away: recover instead
                     recovering = True
+                    continue
+                now = self._state
+                if 0 < redos < FAULT_REDOS and not isinstance(exc, RigFault) and now is not None \
+                        and self._clears_by_itself(now):  # the re-applied setpoint met the next such fault
+                    redos += 1
+                    fault = _FaultCleared(now, f"when {at} was re-applied")
                     continue
                 raise
             if recovering:
@@ -405,7 +503,7 @@ class ServicePlant(Plant):
         return self.rest()
 
     def close(self) -> None:
-        for entity in (self._sub, self._token_sub):
+        for entity in (self._sub, self._events_sub, self._token_sub):
             try:
                 entity.undeclare()
             except Exception:
