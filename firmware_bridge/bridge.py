@@ -3,7 +3,8 @@
 ``Bridge.tick()`` is one control period: drain the link's frames, convert the newest sensor report
 to kPa, let the supervisor check it, run the PID when active (or the vent law while venting), send one
 MOTOR_COMMAND, and build the :class:`~shared.messages.BridgeState`. ``Bridge.start()`` runs ticks at ``control.rate_hz`` on its own
-thread and hands every state and event to the callbacks (the Zenoh face publishes them).
+thread and hands every state and event to the callbacks (the Zenoh face publishes them). That thread
+asks for real-time priority (:func:`shared.priority.realtime`) and says what it got (``loop_priority``).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ from typing import Callable
 
 import numpy as np
 
+from shared import priority
 from shared.config import RigConfig
 from shared.messages import (PRESSURE_WIRE_MAX_KPA, PRESSURE_WIRE_MIN_KPA, REFUSED_WHILE_VENTING, BridgeState, Event,
                              bounded_name, bounded_text)
@@ -90,6 +92,7 @@ class Bridge:
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.last_state: BridgeState | None = None
+        self.priority = ""  # what scheduling the loop thread got (shared.priority), once it runs
 
     # -- requests from other threads (the Zenoh face) -----------------------------------------------
     def request_setpoint(self, pressure_kpa, source: str = "") -> tuple[bool, str, list[float]]:
@@ -163,7 +166,7 @@ class Bridge:
                 "watchdog_ms": self.info.watchdog_ms}
             j = np.asarray(self.jitter_s) if self.jitter_s else np.zeros(1)
             return {"mode": self.supervisor.mode, "faults": dict(self.supervisor.faults), "firmware": info,
-                    "waiting": self.supervisor.waiting,
+                    "waiting": self.supervisor.waiting, "loop_priority": self.priority,
                     "rate_hz": self.rig.control.rate_hz, "chambers": self.rig.chamber_names,
                     "port": self.rig.serial.port, "link": self.link.stats(), "counters": dict(self.counters),
                     "tick_late_ms": {"p50": float(np.percentile(j, 50) * 1e3), "p99": float(np.percentile(j, 99) * 1e3),
@@ -460,6 +463,10 @@ class Bridge:
         self.link.stop()
 
     def _run(self) -> None:
+        self.priority = priority.realtime()  # never fails: the loop runs at whatever the system allowed
+        with self._lock:
+            self._emit_later(SafetyEvent("info", "loop_priority", f"control loop at {self.rig.control.rate_hz:g} Hz, "
+                                         f"{self.priority}"))
         next_t = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()

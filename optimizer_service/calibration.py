@@ -431,6 +431,9 @@ def fit(rig: RigConfig, fit_shots: list[Shot], heldout: list[Shot], *, nodes: in
     """Fit the parameters to ``fit_shots``, validate on ``heldout``; nothing is written."""
     from scipy.optimize import least_squares
 
+    from shared import priority
+
+    priority.background()  # the fit is heavy and not urgent: never ahead of the bridge or the services' I/O
     say = progress or (lambda s: None)
     t_start = time.perf_counter()
     if len(fit_shots) < 2 or not heldout:

@@ -18,7 +18,7 @@ from pathlib import Path
 
 import zenoh
 
-from shared import messages as msg
+from shared import messages as msg, priority
 from shared.config import DEFAULT_RIG, RigConfig, load_rig
 from shared.errors import GeometryError, MannequinError, PayloadError
 from shared.geometry import Mesh, load_mesh
@@ -226,6 +226,7 @@ class OptimizerService:
             pass
 
     def _run(self, job: Job, plant: ServicePlant, resume: bool = False) -> None:
+        priority.background()  # model planning and report pictures: below normal, the control loop goes first
         try:
             try:
                 if resume:

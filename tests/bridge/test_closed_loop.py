@@ -177,6 +177,8 @@ def test_a_port_that_has_not_appeared_yet_is_waited_for_and_a_link_that_was_up_f
         wait_until(lambda: bridge.supervisor.mode == "inactive", 10, "the handshake once the pty is there")
         assert rec.codes("fault") == [] and all(s.mode != "fault" for s in list(rec.states))
         assert bridge.status()["waiting"] == ""
+        said = [e.message for e in list(rec.events) if e.code == "loop_priority"]  # what scheduling it got
+        assert len(said) == 1 and bridge.status()["loop_priority"] in said[0], said
         emu.close_port()
         wait_until(lambda: "link_lost" in bridge.supervisor.faults, 2, "link-lost fault of a link that was up")
     finally:
