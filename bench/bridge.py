@@ -1,6 +1,14 @@
 """Firmware-bridge benchmarks: loop jitter under CPU load, setpoint round trip over Zenoh, noisy-line soak.
 
     .venv/bin/python bench/bridge.py [--seconds 4] [--soak-s 30] [--queries 200]
+    .venv/bin/python bench/bridge.py --priority [--seconds 30] [--rate 100] [--busy-cores 2] [--planning]
+
+``--priority`` measures only the control loop's tick lateness with every core kept busy (``--busy-cores``
+spinning processes, and with ``--planning`` a process doing the optimizer's model planning: ``mannequin
+solve --solver model`` in a loop), before and after the priority change in the same run: the loop at
+the thread's normal scheduling, then at ``shared.priority.realtime``; the last row also runs the
+emulator (the stand-in for the microcontroller, which has a CPU of its own) at real time. It prints
+its table and does not append to docs/BENCHMARKS.md.
 
 The emulator runs as its own process (``mannequin emulator``) so it does not share the bridge's GIL.
 Baselines are taken in the same run: jitter without the load process, and a plain Zenoh get on an
@@ -26,7 +34,7 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from firmware_bridge.bridge import Bridge  # noqa: E402
-from shared import messages as m  # noqa: E402
+from shared import messages as m, priority  # noqa: E402
 from shared.config import ZenohConfig, load_rig  # noqa: E402
 from shared.keys import Keys  # noqa: E402
 from shared.session import make_zenoh_config  # noqa: E402
@@ -44,6 +52,11 @@ with zenoh.open(make_zenoh_config(ZenohConfig(connect=[sys.argv[1]]))) as z:
         with query:
             query.reply(query.key_expr, b"")
 """
+
+
+SPIN = "while 1: pass"
+PLANNING = "import subprocess, sys\nwhile 1: subprocess.run(sys.argv[1:], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)\n"
+RT_CMD = ["chrt", "-f", "10"]  # the emulator at SCHED_FIFO 10, like the bridge's loop
 
 
 def rig_with(port: str, rate_hz: float):
@@ -73,6 +86,88 @@ def jitter(link: str, rate_hz: float, seconds: float, load: bool) -> dict:
         if busy is not None:
             busy.kill()
             busy.wait()
+
+
+def _loaded_run(link: str, rate_hz: float, seconds: float, realtime: bool) -> dict:
+    """Tick lateness and missed reports of one bridge run (the caller provides the load)."""
+    b = Bridge(rig_with(link, rate_hz), realtime_loop=realtime).start()
+    try:
+        wait_until(lambda: b.supervisor.mode == "inactive", 30, "handshake")
+        ok, why, _ = b.request_setpoint([8.0, 6.0, 4.0, 9.0])
+        assert ok, why
+        time.sleep(1.0)  # settle into the rate before counting
+        with b._lock:
+            b.jitter_s.clear()
+            c0, s0 = dict(b.counters), b.link.stats()
+        time.sleep(seconds)
+        with b._lock:
+            late = np.array(b.jitter_s) * 1e3
+            c1, s1 = dict(b.counters), b.link.stats()
+        faults = sorted(b.supervisor.faults)
+        got = b.priority
+    finally:
+        b.stop()
+    d = {k: c1[k] - c0[k] for k in ("ticks", "overruns", "reports", "blind_ticks")}
+    return {"p50": np.percentile(late, 50), "p99": np.percentile(late, 99), "max": late.max(),
+            "over_2ms": int(np.sum(late > 2.0)), "ticks": d["ticks"], "overruns": d["overruns"],
+            "reports": d["reports"], "blind": d["blind_ticks"], "lost": s1["seq_gaps"] - s0["seq_gaps"],
+            "drops": s1["queue_drops"] - s0["queue_drops"], "faults": faults, "priority": got}
+
+
+def priority_table(tmp: Path, rate_hz: float, seconds: float, cores: int, planning: bool) -> list[str]:
+    """Tick lateness at ``rate_hz`` idle, then with every core busy before and after the priority change."""
+    def emulator(rt: bool, name: str) -> Proc:
+        link = str(tmp / f"{name}-tty")
+        emu = Proc((RT_CMD if rt else []) + mannequin("emulator", "--no-zenoh", "--link", link), name, tmp)
+        emu.wait_for("mannequin emulator: ready", 60)
+        emu.link = link
+        return emu
+
+    def load(nice: int) -> list[subprocess.Popen]:
+        procs = [subprocess.Popen([sys.executable, "-c", SPIN]) for _ in range(cores)]
+        if planning:
+            out = tmp / f"planning-{len(list(tmp.glob('planning-*')))}"
+            argv = ["nice", "-n", str(nice), sys.executable, "-c", PLANNING] + mannequin(
+                "solve", "dev_01", "--solver", "model", "--no-figures", "--out", str(out))
+            procs.append(subprocess.Popen(argv, cwd=ROOT, start_new_session=True))
+        return procs
+
+    def stop(procs):
+        for pr in procs:
+            try:
+                os.killpg(pr.pid, 9) if pr.args[0] == "nice" else pr.kill()
+            except ProcessLookupError:
+                pass
+            pr.wait()
+
+    what = f"{cores} spinning processes" + (" + model planning" if planning else "")
+    rows = []
+    runs = [("idle (no load process)", False, False, None, 0),
+            (f"{what}: before (normal priority)", False, False, True, 0),
+            (f"{what}: after (loop SCHED_FIFO, planning nice {priority.BACKGROUND_NICE})", True, False, True,
+             priority.BACKGROUND_NICE),
+            (f"{what}: after, emulator at SCHED_FIFO too", True, True, True, priority.BACKGROUND_NICE)]
+    for i, (name, rt, emu_rt, loaded, nice) in enumerate(runs):
+        emu = emulator(emu_rt, f"prio-emu-{i}")
+        procs = load(nice) if loaded else []
+        try:
+            if procs:
+                time.sleep(2.0)  # let the planning process get going
+            r = _loaded_run(emu.link, rate_hz, seconds, rt)
+            load1 = os.getloadavg()[0]
+        finally:
+            stop(procs)
+            emu.stop()
+        rows.append(f"| {name} | {r['p50']:.3f} | {r['p99']:.3f} | {r['max']:.2f} | {r['over_2ms']} | {r['ticks']} | "
+                    f"{r['overruns']} | {r['lost'] + r['drops']} | {r['blind']} | {', '.join(r['faults']) or 'none'} | "
+                    f"{load1:.1f} | {r['priority']} |")
+        print(rows[-1], flush=True)
+    return [f"Control-loop tick lateness at {rate_hz:g} Hz (ms after its deadline), {seconds:g} s per row, emulator in "
+            "its own process; missed reports = reports the emulator sent that the bridge never took (sequence gaps "
+            "+ queue drops); blind ticks = ticks with no new report:", "",
+            "| run | p50 | p99 | max | ticks > 2 ms | ticks | overruns | missed reports | blind ticks | faults | "
+            "load (1 min) | loop priority |",
+            "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"] + rows
 
 
 def rtt(router: str, link: str, n: int, tmp: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -136,8 +231,19 @@ def main() -> int:
     ap.add_argument("--soak-s", type=float, default=30.0)
     ap.add_argument("--corrupt", type=float, default=1e-3, help="bit-flip probability per byte in the soak")
     ap.add_argument("--queries", type=int, default=200)
+    ap.add_argument("--priority", action="store_true", help="only the tick lateness before/after the priority change")
+    ap.add_argument("--rate", type=float, default=100.0, help="control rate of --priority (Hz)")
+    ap.add_argument("--busy-cores", type=int, default=os.cpu_count() or 2, help="spinning processes of --priority")
+    ap.add_argument("--planning", action="store_true", help="--priority: add a process doing model planning")
     args = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    if args.priority:
+        with tempfile.TemporaryDirectory() as d:
+            lines = priority_table(Path(d), args.rate, args.seconds, args.busy_cores, args.planning)
+        print(f"\nCommand: `{' '.join(['.venv/bin/python', 'bench/bridge.py'] + sys.argv[1:])}`; machine: nproc "
+              f"{os.cpu_count()}, {cpu}, Python {platform.python_version()}, load before {os.getloadavg()}\n")
+        print("\n".join(lines))
+        return 0
     lines = ["## Firmware bridge (bench/bridge.py)", "",
              f"Command: `{' '.join(['.venv/bin/python', 'bench/bridge.py'] + sys.argv[1:])}`; machine: nproc "
              f"{os.cpu_count()}, {cpu}, Python {platform.python_version()}; the 2 cores were shared with other "

@@ -4,7 +4,8 @@
 to kPa, let the supervisor check it, run the PID when active (or the vent law while venting), send one
 MOTOR_COMMAND, and build the :class:`~shared.messages.BridgeState`. ``Bridge.start()`` runs ticks at ``control.rate_hz`` on its own
 thread and hands every state and event to the callbacks (the Zenoh face publishes them). That thread
-asks for real-time priority (:func:`shared.priority.realtime`) and says what it got (``loop_priority``).
+asks for real-time priority (:func:`shared.priority.realtime`), as do the link's threads that feed it,
+and says what it got (``loop_priority``).
 """
 
 from __future__ import annotations
@@ -48,12 +49,13 @@ class Bridge:
 
     def __init__(self, rig: RigConfig, link: SerialLink | None = None, *,
                  on_state: Callable[[BridgeState], None] | None = None,
-                 on_event: Callable[[Event], None] | None = None):
+                 on_event: Callable[[Event], None] | None = None, realtime_loop: bool = True):
         self.rig = rig
         self.k = rig.k
-        self.link = link or make_link(rig)  # [serial] device picks the backend
+        self.link = link or make_link(rig, realtime_loop)  # [serial] device picks the backend
         self.on_state = on_state
         self.on_event = on_event
+        self.realtime_loop = realtime_loop  # False: loop and link keep their scheduling (bench/bridge.py's baseline)
         self.period_s = 1.0 / rig.control.rate_hz
         self.calibration = Calibration(rig.chambers)
         self.pid = PidBank.for_rig(rig.chambers, rig.control)
@@ -87,7 +89,7 @@ class Bridge:
         self._limits = np.zeros(self.k, dtype=np.int64)  # limit-switch bits of the newest report
         self._crc_window: deque[tuple[float, int]] = deque()
         self.counters = {"ticks": 0, "overruns": 0, "reports": 0, "mcu_faults": 0, "rejected_setpoints": 0,
-                         "accepted_setpoints": 0, "bad_payloads": 0, "vents": 0}
+                         "accepted_setpoints": 0, "bad_payloads": 0, "vents": 0, "blind_ticks": 0}
         self.jitter_s: deque[float] = deque(maxlen=100_000)  # tick start lateness (bench)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
@@ -371,6 +373,7 @@ class Bridge:
         if not reports:
             if self._handshake == "done":
                 self._stale_ticks += 1
+                self.counters["blind_ticks"] += 1  # a tick with no new sensor report
                 if self._last_report_s is None:
                     self._last_report_s = now_s
                 gap_s = now_s - self._last_report_s
@@ -463,7 +466,8 @@ class Bridge:
         self.link.stop()
 
     def _run(self) -> None:
-        self.priority = priority.realtime()  # never fails: the loop runs at whatever the system allowed
+        # never fails: the loop runs at whatever the system allowed
+        self.priority = priority.realtime() if self.realtime_loop else f"left as it was: {priority.current()}"
         with self._lock:
             self._emit_later(SafetyEvent("info", "loop_priority", f"control loop at {self.rig.control.rate_hz:g} Hz, "
                                          f"{self.priority}"))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import threading
 
+from shared import priority
 from shared.config import RigConfig
 
 from .openpneu import OpenPneuCodec, Targets
@@ -23,8 +24,8 @@ class OpenPneuLink(SerialLink):
 
     board_pid = True  # the pressure loop runs on the board: the bridge sends targets, not duty
 
-    def __init__(self, rig: RigConfig):
-        super().__init__(rig.serial)
+    def __init__(self, rig: RigConfig, realtime: bool = True):
+        super().__init__(rig.serial, realtime)
         self.codec = OpenPneuCodec([c.channel for c in rig.chambers],
                                    [c.sensor.offset_counts for c in rig.chambers],
                                    [c.sensor.kpa_per_count for c in rig.chambers])
@@ -47,6 +48,8 @@ class OpenPneuLink(SerialLink):
             self._watchdog_thread.join(2)
 
     def _watch(self) -> None:
+        if self.realtime:
+            priority.realtime()  # it stops the board when the loop is silent: it must not wait behind heavy work
         while not self._stop.wait(WATCHDOG_POLL_S):
             wire = self.codec.watchdog()
             if not wire:
@@ -69,8 +72,9 @@ class OpenPneuLink(SerialLink):
         return out
 
 
-def make_link(rig: RigConfig) -> SerialLink:
-    """The link for ``[serial] device``: ``mannequin`` (our firmware's frames) or ``openpneu``."""
+def make_link(rig: RigConfig, realtime: bool = True) -> SerialLink:
+    """The link for ``[serial] device``: ``mannequin`` (our firmware's frames) or ``openpneu``; ``realtime``:
+    its threads ask for real-time priority, like the control loop."""
     if rig.serial.device == "openpneu":
-        return OpenPneuLink(rig)
-    return SerialLink(rig.serial)
+        return OpenPneuLink(rig, realtime)
+    return SerialLink(rig.serial, realtime)

@@ -15,9 +15,9 @@ Faults and how they clear:
 - ``overpressure:<chamber>`` (measured > hard_max_kpa): latched; that chamber vents while above its
   max_kpa; cleared by an explicit reset once every chamber is below its hard maximum.
 - ``estop``: latched; cleared by an explicit reset.
-- ``link_lost`` (a link that was open went away), ``stale_reports``, ``crc_storm``, ``firmware_watchdog``, ``firmware:...``: clear by
-  themselves when the condition goes away; the bridge then comes back ``inactive`` (a new setpoint
-  is needed to move again, so nothing restarts on its own after a link failure).
+- ``link_lost`` (a link that was open went away), ``stale_reports``, ``crc_storm``, ``firmware_watchdog``,
+  ``firmware:...``: clear by themselves when the condition goes away; the bridge then comes back
+  ``inactive`` (a new setpoint is needed to move again, so nothing restarts on its own after a link failure).
 """
 
 from __future__ import annotations

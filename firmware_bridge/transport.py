@@ -23,6 +23,7 @@ from collections import deque
 
 import serial
 
+from shared import priority
 from shared.config import SerialConfig
 
 from . import protocol as p
@@ -69,8 +70,12 @@ def write_all(port, data: bytes, stall_s: float) -> None:
 class SerialLink:
     """A self-reconnecting framed serial link (thread-safe ``send``/``take_frames``)."""
 
-    def __init__(self, cfg: SerialConfig):
+    def __init__(self, cfg: SerialConfig, realtime: bool = True):
         self.cfg = cfg
+        # the reader feeds the control loop: real time like it, or a GIL it holds while a busy machine keeps
+        # it off the CPU would hold the loop up too (a priority inversion)
+        self.realtime = realtime
+        self.priority = ""
         self.decoder = p.FrameDecoder()
         self.encoder = p.FrameEncoder()
         self._frames: deque[p.Frame] = deque(maxlen=RX_QUEUE_FRAMES)
@@ -141,7 +146,7 @@ class SerialLink:
                     "overruns": s.overruns, "seq_gaps": s.seq_gaps, "reconnects": self.reconnects,
                     "disconnects": self.disconnects, "queue_drops": self.queue_drops,
                     "write_errors": self.write_errors, "frames_sent": self.frames_sent,
-                    "connected": self.connected, "last_error": self.last_error}
+                    "connected": self.connected, "last_error": self.last_error, "reader_priority": self.priority}
 
     # -- the reader thread --------------------------------------------------------------------------
     def _open(self) -> bool:
@@ -176,6 +181,8 @@ class SerialLink:
                 pass
 
     def _run(self) -> None:
+        if self.realtime:
+            self.priority = priority.realtime()
         while not self._stop.is_set():
             port = self._port
             if port is None:

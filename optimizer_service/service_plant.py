@@ -252,8 +252,8 @@ class ServicePlant(Plant):
             except _FaultCleared as exc:
                 redos += 1
                 if redos > FAULT_REDOS:
-                    raise RigFault(f"bridge went into fault {exc.during} ({self._fault_words(exc.state)}); the scan does "
-                                   f"not count, and it had already been redone {FAULT_REDOS} times after such "
+                    raise RigFault(f"bridge went into fault {exc.during} ({self._fault_words(exc.state)}); the scan "
+                                   f"does not count, and it had already been redone {FAULT_REDOS} times after such "
                                    "faults") from None
                 fault = exc
                 continue
