@@ -144,7 +144,7 @@ def priority_table(tmp: Path, rate_hz: float, seconds: float, cores: int, planni
     rows = []
     runs = [("idle (no load process)", False, False, None, 0),
             (f"{what}: before (normal priority)", False, False, True, 0),
-            (f"{what}: after (loop SCHED_FIFO, planning nice {priority.BACKGROUND_NICE})", True, False, True,
+            (f"{what}: after (loop SCHED_FIFO, planning nice +{priority.BACKGROUND_NICE})", True, False, True,
              priority.BACKGROUND_NICE),
             (f"{what}: after, emulator at SCHED_FIFO too", True, True, True, priority.BACKGROUND_NICE)]
     for i, (name, rt, emu_rt, loaded, nice) in enumerate(runs):
