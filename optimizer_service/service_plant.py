@@ -21,14 +21,13 @@ from typing import Callable
 import numpy as np
 import zenoh
 
+from firmware_bridge.safety import LATCHED_PREFIXES
 from shared import messages as msg
 from shared.config import RigConfig
 from shared.errors import PayloadError, ServiceUnavailable
 from shared.keys import Keys
 from shared.session import services_present
 from shared.units import now_ns
-
-from firmware_bridge.safety import LATCHED_PREFIXES
 
 from .plant import Measurement, Plant, PlantError
 from .sampling import Sampler, SamplingError
@@ -234,10 +233,7 @@ class ServicePlant(Plant):
                     self.on_wait(f"bridge fault cleared: re-applying {np.round(a_kpa, 3).tolist()} kPa, re-settling "
                                  f"and re-scanning (redo {redos} of {FAULT_REDOS})")
                     fault = None
-                if recovering:
-                    self._recommand(a_kpa, changes)
-                else:
-                    self.command(a_kpa)
+                self._command_through_faults(a_kpa, recovering, changes, at)
                 self._take_fault()  # from the accepted command on, a fault spoils this actuation's scan
                 t_cmd = now_ns()
                 state = self._wait_state(
@@ -262,15 +258,9 @@ class ServicePlant(Plant):
                 self.on_wait(f"the bridge went away or restarted during the actuation {at}: pausing, then "
                              "re-applying it and re-settling before the scan counts")
                 continue
-            except (PlantError, ServiceUnavailable) as exc:
+            except (PlantError, ServiceUnavailable):
                 if self.bridge_changes != changes:  # the failure is the bridge going away: recover instead
                     recovering = True
-                    continue
-                now = self._state
-                if 0 < redos < FAULT_REDOS and not isinstance(exc, RigFault) and now is not None \
-                        and self._clears_by_itself(now):  # the re-applied setpoint met the next such fault
-                    redos += 1
-                    fault = _FaultCleared(now, f"when {at} was re-applied")
                     continue
                 raise
             if recovering:
@@ -280,6 +270,27 @@ class ServicePlant(Plant):
             return Measurement(points_m=np.asarray(frame.points_np(), np.float64),
                                normals=None if frame.normals is None else np.asarray(frame.normals_np(), np.float64),
                                pressure_kpa=measured, setpoint_kpa=a_kpa.copy())
+
+    def _command_through_faults(self, a_kpa: np.ndarray, recovering: bool, changes: int, at: str) -> None:
+        """Command ``a_kpa`` (again, after a bridge change); a refusal because the bridge is in a fault that
+        clears by itself (it faulted between actuations, or again) is _FaultCleared, to be waited out."""
+        t_sent = now_ns()
+        try:
+            if recovering:
+                self._recommand(a_kpa, changes)
+            else:
+                self.command(a_kpa)
+        except RigFault:
+            raise
+        except PlantError:
+            deadline = time.monotonic() + FAULT_TEXT_WAIT_S  # the state that shows why may come just after the reply
+            with self._state_cond:
+                while (self._state is None or self._state.stamp_ns < t_sent) and time.monotonic() < deadline:
+                    self._state_cond.wait(max(deadline - time.monotonic(), 0.0))
+                now = self._state
+            if now is not None and now.stamp_ns >= t_sent and self._clears_by_itself(now):
+                raise _FaultCleared(now, f"when {at} was commanded") from None
+            raise
 
     def _take_fault(self) -> msg.BridgeState | None:
         """The first faulted bridge state seen since the last call (None if none), and forget it."""

@@ -45,27 +45,39 @@ def test_bridge_kill_9_mid_job_pauses_reapplies_the_actuation_and_continues(stac
         events.undeclare()
 
 
-def test_a_fault_mid_job_ends_it_with_the_rig_vented_within_a_bound(stack, client, keys, progress):
-    """Issue 17.1 (job side): the microcontroller goes silent mid-job (stale reports: a fault); when it is back
-    the job has ended failed, the rig reads ~0 kPa and the job's record says it was vented."""
+def test_a_fault_mid_job_is_waited_out_and_the_job_ends_done_and_vented(stack, client, keys, progress):
+    """Issue 25.1 (was 17.1's failed job): the microcontroller goes silent while an actuation settles (stale
+    reports: a fault that clears by itself); the job waits for it, re-applies the actuation once it is back,
+    and ends done, vented."""
     rig = load_rig(stack.rig_path)
-    reply = submit(client, keys, max_steps=2, initial_kpa=OPEN)
-    assert reply.ok, reply.reason
-    job_id = reply.job.job_id
-    wait_until(lambda: progress.actuations(job_id) >= 2, 200, "two actuations")
-    sim = stack.procs["sim"]
-    sim.signal(signal.SIGSTOP)  # the emulated microcontroller (and the skin) freeze: the bridge faults
+    seen = []  # (setpoint, faults) of every bridge state
+    states = client.declare_subscriber(keys.bridge_state, lambda s: seen.append(
+        (lambda st: (st.setpoint_kpa, st.faults))(msg.decode(s.payload.to_bytes(), msg.BridgeState))))
     try:
-        status = wait_until(lambda: (st := ask(client, keys, msg.JobStatusQuery(job_id=job_id)).job)
-                            and "bringing the rig to rest" in st.message and st, 90, "the job to end on the fault")
-        assert "fault" in status.message, status.message
+        reply = submit(client, keys, max_steps=1, initial_kpa=OPEN, options={"max_actuations": 4})
+        assert reply.ok, reply.reason
+        job_id = reply.job.job_id
+        wait_until(lambda: progress.actuations(job_id) >= 2, 200, "two actuations")
+        second = seen[-1][0]
+        wait_until(lambda: seen[-1][0] != second, 200, "the third actuation's setpoint")
+        sim = stack.procs["sim"]
+        sim.signal(signal.SIGSTOP)  # the emulated microcontroller (and the skin) freeze: the bridge faults
+        try:
+            wait_until(lambda: "stale_reports" in seen[-1][1], 30, "the bridge's stale-report fault")
+            # the job notices at once while it settles; while it scans, the frozen skin stops the scanner first
+            wait_until(lambda: any(w in ask(client, keys, msg.JobStatusQuery(job_id=job_id)).job.message
+                                   for w in ("waiting for it to clear", "waiting for the scanner")), 90,
+                       "the job to wait for the bridge or the scanner")
+            assert progress.result(job_id) is None  # paused, not failed
+        finally:
+            sim.signal(signal.SIGCONT)
+        res = wait_until(lambda: progress.result(job_id), 300, "the job's result once the microcontroller is back")
+        assert res.state == "done" and res.actuations == 4, res.reason
+        assert res.rest.startswith("vented"), res.rest
+        log = (RunFolder(res.run_dir).path / "events.log").read_text()
+        assert "stale_reports: no sensor report for" in log and "redo 1 of" in log, log
     finally:
-        sim.signal(signal.SIGCONT)
-    t_back = time.monotonic()
-    res = wait_until(lambda: progress.result(job_id), rig.jobs.rest_timeout_s + 30, "the job's result")
-    assert res.state == "failed" and "fault" in res.reason, res.reason
-    assert res.rest.startswith("vented"), res.rest
-    assert time.monotonic() - t_back <= rig.jobs.rest_timeout_s + 10
+        states.undeclare()
     sub = client.declare_subscriber(keys.bridge_state)
     try:
         state = msg.decode(sub.recv().payload.to_bytes(), msg.BridgeState)
@@ -75,4 +87,4 @@ def test_a_fault_mid_job_ends_it_with_the_rig_vented_within_a_bound(stack, clien
     assert RunFolder(res.run_dir).result()["rest"] == res.rest
     # the finished job's state is released (service.release_job), its status is still answered
     st = wait_until(lambda: ask(client, keys, msg.JobStatusQuery(job_id=job_id)).job, 10, "the job's status")
-    assert st.state == "failed" and st.actuations == res.actuations and st.steps == res.steps, st
+    assert st.state == "done" and st.actuations == res.actuations and st.steps == res.steps, st

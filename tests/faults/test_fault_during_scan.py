@@ -16,6 +16,7 @@ import pytest
 
 import msgspec
 
+from optimizer_service.plant import PlantError
 from optimizer_service.service_plant import FAULT_REDOS, RigFault, ServicePlant
 from shared import messages as msg
 from shared.config import ZenohConfig, load_rig
@@ -185,3 +186,36 @@ def test_without_a_fault_the_scan_counts_and_an_earlier_fault_is_not_held_agains
     plant._settled_scan = lambda after_ns: plant.frame
     m = plant._actuate(A)
     assert m.points_m.shape == (10, 3)
+
+
+def test_a_setpoint_refused_by_a_bridge_in_a_fault_that_clears_is_waited_out_and_sent_again(plant):
+    """The bridge faulted between actuations (while the solver planned): the next setpoint is refused."""
+    commands, said = [], []
+
+    def command(a):
+        commands.append(a)
+        if len(commands) == 1:
+            _fault_event(plant, "stale_reports", STALE_TEXT)
+            _feed(plant, _state("fault", ["stale_reports"], now_ns()))
+            raise PlantError("bridge rejected the setpoint: bridge is fault (stale_reports: ...), setpoint not applied")
+
+    def on_wait(why):
+        said.append(why)
+        if "waiting for it to clear" in why:
+            _feed(plant, _state("inactive", (), now_ns()))
+
+    plant.command, plant.on_wait = command, on_wait
+    plant._settled_scan = lambda after_ns: plant.frame
+    m = plant._actuate(A)
+    assert m.points_m.shape == (10, 3) and len(commands) == 2
+    assert any("when at [2.0, 1.0, 0.0, 0.5] kPa was commanded" in w and STALE_TEXT in w for w in said), said
+
+
+def test_a_setpoint_refused_for_another_reason_fails_at_once(plant):
+    def command(a):
+        _feed(plant, _state("inactive", (), now_ns()))
+        raise PlantError("bridge rejected the setpoint: chamber 'belly' above its max_kpa")
+
+    plant.command = command
+    with pytest.raises(PlantError, match="above its max_kpa"):
+        plant._actuate(A)
