@@ -3,7 +3,9 @@
 ``Bridge.tick()`` is one control period: drain the link's frames, convert the newest sensor report
 to kPa, let the supervisor check it, run the PID when active (or the vent law while venting), send one
 MOTOR_COMMAND, and build the :class:`~shared.messages.BridgeState`. ``Bridge.start()`` runs ticks at ``control.rate_hz`` on its own
-thread and hands every state and event to the callbacks (the Zenoh face publishes them).
+thread and hands every state and event to the callbacks (the Zenoh face publishes them). That thread
+asks for real-time priority (:func:`shared.priority.realtime`), as do the link's threads that feed it,
+and says what it got (``loop_priority``).
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ from typing import Callable
 
 import numpy as np
 
+from shared import priority
 from shared.config import RigConfig
 from shared.messages import (PRESSURE_WIRE_MAX_KPA, PRESSURE_WIRE_MIN_KPA, REFUSED_WHILE_VENTING, BridgeState, Event,
                              bounded_name, bounded_text)
@@ -46,12 +49,13 @@ class Bridge:
 
     def __init__(self, rig: RigConfig, link: SerialLink | None = None, *,
                  on_state: Callable[[BridgeState], None] | None = None,
-                 on_event: Callable[[Event], None] | None = None):
+                 on_event: Callable[[Event], None] | None = None, realtime_loop: bool = True):
         self.rig = rig
         self.k = rig.k
-        self.link = link or make_link(rig)  # [serial] device picks the backend
+        self.link = link or make_link(rig, realtime_loop)  # [serial] device picks the backend
         self.on_state = on_state
         self.on_event = on_event
+        self.realtime_loop = realtime_loop  # False: loop and link keep their scheduling (bench/bridge.py's baseline)
         self.period_s = 1.0 / rig.control.rate_hz
         self.calibration = Calibration(rig.chambers)
         self.pid = PidBank.for_rig(rig.chambers, rig.control)
@@ -71,6 +75,7 @@ class Bridge:
         self.info: p.Info | None = None
         self._gen = -1
         self._handshake = "hello"  # hello → config → done
+        self._waiting_reason = ""  # the open error last reported while waiting for the device
         self._last_handshake_send = -1e9
         self._config_seq: int | None = None
         self._estop_sent_seq: int | None = None
@@ -84,11 +89,12 @@ class Bridge:
         self._limits = np.zeros(self.k, dtype=np.int64)  # limit-switch bits of the newest report
         self._crc_window: deque[tuple[float, int]] = deque()
         self.counters = {"ticks": 0, "overruns": 0, "reports": 0, "mcu_faults": 0, "rejected_setpoints": 0,
-                         "accepted_setpoints": 0, "bad_payloads": 0, "vents": 0}
+                         "accepted_setpoints": 0, "bad_payloads": 0, "vents": 0, "blind_ticks": 0}
         self.jitter_s: deque[float] = deque(maxlen=100_000)  # tick start lateness (bench)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
         self.last_state: BridgeState | None = None
+        self.priority = ""  # what scheduling the loop thread got (shared.priority), once it runs
 
     # -- requests from other threads (the Zenoh face) -----------------------------------------------
     def request_setpoint(self, pressure_kpa, source: str = "") -> tuple[bool, str, list[float]]:
@@ -162,6 +168,7 @@ class Bridge:
                 "watchdog_ms": self.info.watchdog_ms}
             j = np.asarray(self.jitter_s) if self.jitter_s else np.zeros(1)
             return {"mode": self.supervisor.mode, "faults": dict(self.supervisor.faults), "firmware": info,
+                    "waiting": self.supervisor.waiting, "loop_priority": self.priority,
                     "rate_hz": self.rig.control.rate_hz, "chambers": self.rig.chamber_names,
                     "port": self.rig.serial.port, "link": self.link.stats(), "counters": dict(self.counters),
                     "tick_late_ms": {"p50": float(np.percentile(j, 50) * 1e3), "p99": float(np.percentile(j, 99) * 1e3),
@@ -254,12 +261,20 @@ class Bridge:
         return vent_duty(self.measured, sup.vent_duty)
 
     def _link_housekeeping(self, now_s: float) -> None:
+        """Handshake on every new connection; a link that was open and went away is ``link_lost``.
+
+        A port that never opened yet is no fault: the bridge waits for the device (``unconfigured``,
+        saying so once per distinct reason), as at a stack's start before the emulator made its pty.
+        """
         sup, link = self.supervisor, self.link
-        sup.set_condition("link_lost", not link.connected,
+        sup.set_condition("link_lost", not link.connected and link.generation > 0,
                           f"serial link to {self.rig.serial.port} lost: {link.last_error or 'not open'}")
         if not link.connected:
             sup.link_configured(False)
+            if link.generation == 0:
+                self._waiting_for_device()
             return
+        sup.set_waiting("")
         if link.generation != self._gen:  # a new connection: handshake again
             self._gen = link.generation
             self._handshake = "hello"
@@ -283,6 +298,15 @@ class Bridge:
             self._estop_sent_value = sup.estop
             self.link.send(p.Estop(sup.estop))
             self._estop_last_send = now_s
+
+    def _waiting_for_device(self) -> None:
+        why = self.link.last_error if self.link.started else ""
+        text = f"waiting for the device on {self.rig.serial.port}" + (f" ({why})" if why else "") + \
+            f"; trying every {self.rig.serial.reconnect_s:g} s"
+        if why and why != self._waiting_reason:  # the reader thread has tried the port at least once
+            self._waiting_reason = why
+            self._emit_later(SafetyEvent("info", "waiting_for_device", text))
+        self.supervisor.set_waiting(text)
 
     def _drain(self) -> list[p.SensorReport]:
         sup = self.supervisor
@@ -349,6 +373,7 @@ class Bridge:
         if not reports:
             if self._handshake == "done":
                 self._stale_ticks += 1
+                self.counters["blind_ticks"] += 1  # a tick with no new sensor report
                 if self._last_report_s is None:
                     self._last_report_s = now_s
                 gap_s = now_s - self._last_report_s
@@ -441,6 +466,11 @@ class Bridge:
         self.link.stop()
 
     def _run(self) -> None:
+        # never fails: the loop runs at whatever the system allowed
+        self.priority = priority.realtime() if self.realtime_loop else f"left as it was: {priority.current()}"
+        with self._lock:
+            self._emit_later(SafetyEvent("info", "loop_priority", f"control loop at {self.rig.control.rate_hz:g} Hz, "
+                                         f"{self.priority}"))
         next_t = time.monotonic()
         while not self._stop.is_set():
             now = time.monotonic()
