@@ -55,7 +55,7 @@ def run(args) -> int:
     cal_run = json.loads(cal_file.read_text())
     shipped = load_rig(ROOT / "deploy" / "rigs" / "sim.toml")
     coarse = msgspec.structs.replace(shipped, simulation=msgspec.structs.replace(shipped.simulation, nodes=args.nodes))
-    calibrated = load_rig(model_path)
+    calibrated = load_rig(model_path, calibration=True)
     if calibrated.calibration is None:
         print("calibration not adopted: nothing to compare", flush=True)
         return 1
@@ -126,7 +126,7 @@ def floor(args) -> int:
     preds = {f"plant parameters, {n} nodes": SkinPredictor.for_plant(shipped, at(plant_rig, n))
              for n in (int(x) for x in args.floor_nodes.split(","))}
     for d in args.dirs:
-        rig = load_rig(Path(d) / "rig" / "sim.toml")
+        rig = load_rig(Path(d) / "rig" / "sim.toml", calibration=True)
         if rig.calibration is not None:
             preds[f"calibrated ({d}), {rig.calibration.nodes} nodes"] = SkinPredictor.for_rig(rig)
     preds["uncalibrated, 1500 nodes"] = SkinPredictor.for_rig(shipped)

@@ -240,7 +240,7 @@ def _dfo(name, solver, sampler, plant, rig, budget):
 
 
 def cmd_run(args) -> int:
-    model_rig = load_rig(rig_path(args.rig))
+    model_rig = load_rig(rig_path(args.rig), calibration=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for plant_name in args.plants.split(","):

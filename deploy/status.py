@@ -138,9 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         if router is not None:
             router.close()
     report(names, rig.name, health, routers=routers)
-    from optimizer_service.calibration import summary  # the calibration beside this rig file: age, held-out error
+    from optimizer_service.calibration import file_summary  # the calibration beside this rig file: age, error
 
-    print(f"  {summary(rig)}")
+    print(f"  {file_summary(rig, args.rig)}")
     if not names:
         print("mannequin status: no service answered; start the stack with `mannequin up`", file=sys.stderr)
         return 1

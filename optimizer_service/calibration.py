@@ -634,18 +634,26 @@ def summary(rig: RigConfig, now: datetime | None = None) -> str:
             f"(uncalibrated {cal.heldout_before_mm:.2f} mm)")
 
 
-def current(rig: RigConfig, rig_path: str | Path | None) -> tuple[RigConfig, str]:
-    """The rig with its calibration file as it is *now* (a service loaded its rig at start; a calibration
-    written since applies from the next job) and what changed, "" if nothing. A file that does not load
-    keeps the calibration in use, and says why; no file means the rig file as written."""
-    from shared.config import DEFAULT_RIG, with_calibration
+def file_summary(rig: RigConfig, rig_path: str | Path | None) -> str:
+    """:func:`summary` of the calibration beside ``rig_path`` as it is now; one that does not load is named."""
     from shared.errors import ConfigError
 
-    path = Path(rig_path) if rig_path else DEFAULT_RIG
     try:
-        now = with_calibration(msgspec.structs.replace(rig, calibration=None), path)
+        now, _ = current(rig, rig_path)
     except ConfigError as exc:
-        return rig, f"calibration not reloaded, the one in use is kept: {exc}"
+        return f"model: {exc}"
+    return summary(now)
+
+
+def current(rig: RigConfig, rig_path: str | Path | None) -> tuple[RigConfig, str]:
+    """The rig with its calibration file as it is *now* (a service loaded its rig at start; a calibration
+    written since applies from the next job) and what changed, "" if nothing; no file means the rig file
+    as written. A file that does not load raises ConfigError naming it: what plans on the model is
+    refused with it until it is fixed (a model nobody can read is not quietly replaced by another)."""
+    from shared.config import DEFAULT_RIG, with_calibration
+
+    path = Path(rig_path) if rig_path else DEFAULT_RIG
+    now = with_calibration(msgspec.structs.replace(rig, calibration=None), path)
     if msgspec.to_builtins(now.calibration) == msgspec.to_builtins(rig.calibration):
         return rig, ""
     return now, f"model calibration reloaded: {summary(now)}"
@@ -944,7 +952,7 @@ def main(argv: list[str] | None = None) -> int:
     untouched = "any existing calibration is left as it was"
     # set-up errors (bad arguments, a rig file that does not load, refused data) are exit 2, before any actuation
     try:
-        rig = load_rig(args.rig)
+        rig = load_rig(args.rig, calibration=True)
         spec = args.plant or ("sim" if args.plant_rig else None)
         if args.plant_rig and spec != "sim":
             parser.error("--plant-rig is for the sim plant (an outside plant or the Zenoh rig brings its own physics)")

@@ -67,7 +67,7 @@ def solve_main(argv: list[str] | None = None) -> int:
     parser = solve_parser()
     args = parser.parse_args(argv)
     try:
-        rig = load_rig(args.rig)
+        rig = load_rig(args.rig, calibration=True)
         if args.initial is not None:
             try:
                 rig.check_pressures(args.initial, what="--initial")

@@ -248,7 +248,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = reach_parser()
     args = parser.parse_args(argv)
     try:
-        rig = load_rig(args.rig)
+        rig = load_rig(args.rig, calibration=True)
         loaded = load_target(args.target, rig, units=args.units)
         for notice in loaded.notices:
             print(f"mannequin reach: {notice}", flush=True)

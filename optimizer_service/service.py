@@ -16,11 +16,12 @@ import threading
 import uuid
 from pathlib import Path
 
+import msgspec
 import zenoh
 
 from shared import messages as msg
-from shared.config import DEFAULT_RIG, RigConfig, load_rig
-from shared.errors import GeometryError, MannequinError, PayloadError
+from shared.config import DEFAULT_RIG, RigConfig, load_rig, with_calibration
+from shared.errors import ConfigError, GeometryError, MannequinError, PayloadError
 from shared.geometry import Mesh, load_mesh
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
@@ -34,6 +35,7 @@ from .service_plant import REQUIRED_SERVICES, ServicePlant
 PRESENCE_GRACE_S = 2.0  # how long a submit waits for a required service's liveliness token to arrive
 
 SERVICE = "optimizer"
+MODEL_SOLVER = "model"  # the solver that plans on the rig's skin model (shared/registry.py)
 
 
 def new_job_id() -> str:
@@ -48,6 +50,11 @@ def release_job(job: Job) -> int:
     """
     job.release()
     return gc.collect()
+
+
+def plans_on_the_model(req: msg.JobSubmit, rig: RigConfig) -> bool:
+    """Whether a job reads the rig's skin model: the model solver, a best reachable first, a refit after it."""
+    return req.solver == MODEL_SOLVER or req.reach or rig.jobs.refit_calibration
 
 
 class _ResumeFailed(Exception):
@@ -169,7 +176,12 @@ class OptimizerService:
         if self.rig_path is not None:  # a `mannequin calibrate` since the start applies from this job on
             from .calibration import current
 
-            self.rig, changed = current(self.rig, self.rig_path)
+            try:
+                self.rig, changed = current(self.rig, self.rig_path)
+            except ConfigError as exc:  # the model file is ours to report; a job that does not plan on it runs
+                if plans_on_the_model(req, self.rig):
+                    return self._refuse(f"cannot start the job: {exc}")
+                self.rig, changed = msgspec.structs.replace(self.rig, calibration=None), ""
             if changed:
                 print(f"mannequin optimizer: {changed}", flush=True)
         spec = JobSpec(job_id=new_job_id(), target_name=req.target_name or target.name or "target",
@@ -278,11 +290,17 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         rig = load_rig(args.rig)
+        rig_path = Path(args.rig) if args.rig else DEFAULT_RIG
+        try:
+            rig = with_calibration(rig, rig_path)
+        except ConfigError as exc:  # said now; every job that plans on the model is refused with it
+            print(f"mannequin optimizer: {exc}: jobs that plan on the skin model are refused until it loads",
+                  file=sys.stderr, flush=True)
         run_root = Path(args.runs) if args.runs else rig.resolve(rig.jobs.run_dir)
         run_root.mkdir(parents=True, exist_ok=True)
         ss = ServiceSession(SERVICE, Keys(rig.name), zenoh_config_from_args(args, rig))
         service = OptimizerService(rig, ss, run_root.resolve())
-        service.rig_path = Path(args.rig) if args.rig else DEFAULT_RIG
+        service.rig_path = rig_path
     except (MannequinError, OSError) as exc:
         print(f"mannequin optimizer: {exc}", file=sys.stderr)
         return 1

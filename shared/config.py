@@ -595,14 +595,20 @@ def parse_rig(text: str | bytes, *, source: str = "<string>", base_dir: str | Pa
     return msgspec.structs.replace(cfg, base_dir=str(base_dir))
 
 
-def load_rig(path: str | Path | None = None) -> RigConfig:
-    """Load a rig file (default: ``deploy/rigs/sim.toml``)."""
+def load_rig(path: str | Path | None = None, *, calibration: bool = False) -> RigConfig:
+    """Load a rig file (default: ``deploy/rigs/sim.toml``), the file alone.
+
+    ``calibration=True`` also attaches the skin model's calibration beside it (:func:`with_calibration`):
+    only what plans on the model asks for it (the optimizer, ``solve``, ``reach``, ``calibrate``), so a
+    model file that does not load never stops the bridge, ``vent``, the scanner, the sim or the monitor.
+    """
     p = Path(path) if path else DEFAULT_RIG
     try:
         data = p.read_bytes()
     except OSError as exc:
         raise ConfigError(f"{p}: cannot read rig file: {exc.strerror or exc}") from None
-    return with_calibration(parse_rig(data, source=str(p), base_dir=p.resolve().parent), p)
+    rig = parse_rig(data, source=str(p), base_dir=p.resolve().parent)
+    return with_calibration(rig, p) if calibration else rig
 
 
 def calibration_path(rig_path: str | Path) -> Path:
@@ -612,15 +618,19 @@ def calibration_path(rig_path: str | Path) -> Path:
 
 
 def with_calibration(cfg: RigConfig, rig_path: Path) -> RigConfig:
-    """The rig with its calibration file attached when there is one (a rig without one is as written)."""
+    """The rig with its calibration file attached when there is one (a rig without one is as written).
+
+    A file that does not load is a ConfigError naming it, what is wrong and how to get out of it.
+    """
     cal = calibration_path(rig_path)
     if cfg.calibration is not None or not cal.is_file():
         return cfg
+    way_out = "fix it or remove it (mannequin calibrate writes a new one)"
     try:
         c = msgspec.toml.decode(cal.read_bytes(), type=Calibration)
-    except (msgspec.ValidationError, msgspec.DecodeError, ValueError) as exc:
-        raise ConfigError(f"{cal}: {exc}") from None
+    except (msgspec.ValidationError, msgspec.DecodeError, ValueError, OSError) as exc:
+        raise ConfigError(f"skin model calibration {cal} does not load: {exc}; {way_out}") from None
     if c.rig != cfg.name or c.chambers != cfg.chamber_names:
-        raise ConfigError(f"{cal}: fitted on rig {c.rig!r} with chambers {c.chambers}, not on this rig "
-                          f"({cfg.name!r}, {cfg.chamber_names})")
+        raise ConfigError(f"skin model calibration {cal}: fitted on rig {c.rig!r} with chambers {c.chambers}, not "
+                          f"on this rig ({cfg.name!r}, {cfg.chamber_names}); {way_out}")
     return msgspec.structs.replace(cfg, calibration=c)

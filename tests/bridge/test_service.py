@@ -8,7 +8,7 @@ import threading
 import zenoh
 
 from shared import messages as m
-from shared.config import ZenohConfig
+from shared.config import DEFAULT_RIG, ZenohConfig, calibration_path
 from shared.keys import Keys
 from shared.session import make_zenoh_config
 from tests.support import ROOT, Proc, mannequin, wait_until
@@ -25,12 +25,17 @@ def _query(session, key, payload: bytes, type_, timeout_s=5.0):
 
 
 def test_bridge_and_emulator_processes_over_zenoh(router, tmp_path):
+    """Beside the rig file lies a truncated skin-model calibration: the bridge and `mannequin vent` never read it."""
     link = str(tmp_path / "tty")
+    rig = tmp_path / "lab.toml"
+    rig.write_bytes(DEFAULT_RIG.read_bytes())
+    calibration_path(rig).write_text('rig = "sim"\nchambers = ["chest", "upper_wa')  # a torn write
     emu = Proc(mannequin("emulator", "--link", link, "--time-scale", "2", "--connect", router), "emulator", tmp_path)
     bridge = None
     try:
         emu.wait_for(r"mannequin emulator: ready", 30)
-        bridge = Proc(mannequin("bridge", "--port", link, "--rate-hz", "60", "--connect", router), "bridge", tmp_path)
+        bridge = Proc(mannequin("bridge", "--rig", str(rig), "--port", link, "--rate-hz", "60", "--connect", router),
+                      "bridge", tmp_path)
         bridge.wait_for(r"mannequin bridge: ready", 30)
         conf = make_zenoh_config(ZenohConfig(connect=[router]))
         with zenoh.open(conf) as z:
@@ -78,7 +83,7 @@ def test_bridge_and_emulator_processes_over_zenoh(router, tmp_path):
             wait_until(lambda: (s := drain()) is not None and s.mode == "inactive", 5, "reset by query")
             bridge.wait_for(r"bridge CRITICAL fault estop: emergency stop engaged by test", 5)  # every fault in its log
 
-            vent = subprocess.run(mannequin("vent", "--connect", router, "--timeout", "20"), cwd=ROOT,
+            vent = subprocess.run(mannequin("vent", "--rig", str(rig), "--connect", router, "--timeout", "20"), cwd=ROOT,
                                   capture_output=True, text=True, timeout=60)
             assert vent.returncode == 0, (vent.stdout + vent.stderr, _query(z, KEYS.bridge_status, b"", m.ServiceStatus), drain())
             assert "vented: every chamber" in vent.stdout and "Traceback" not in vent.stderr

@@ -85,7 +85,7 @@ def test_calibrate_over_zenoh_settles_scans_vents_and_keeps_the_calibration(stac
     assert code == 0, out[-3000:]
     for line in ("fit 1/3: a = ", "fit 3/3", "held-out 1/1", "sequence done: rig vented"):
         assert line in out, out[-3000:]
-    cal = load_rig(model_rig).calibration
+    cal = load_rig(model_rig, calibration=True).calibration
     # a scan of a skin that had not settled (the sim's equilibrium late under load) is left out, and says so
     left_out = out.count("mannequin calibrate: left out ")
     assert cal is not None and cal.nodes == 300, out[-3000:]

@@ -135,9 +135,9 @@ def test_write_is_atomic_and_the_rig_loads_it(setup, tmp_path, monkeypatch):
     _, _, _, res = setup
     rig_file = tmp_path / "sim.toml"
     rig_file.write_bytes(DEFAULT_RIG.read_bytes())
-    assert load_rig(rig_file).calibration is None  # no file: the rig as written
+    assert load_rig(rig_file, calibration=True).calibration is None  # no file: the rig as written
     cal.write_calibration(rig_file, res.calibration)
-    loaded = load_rig(rig_file)
+    loaded = load_rig(rig_file, calibration=True)
     assert loaded.calibration.gain == pytest.approx(res.calibration.gain)
     before = calibration_path(rig_file).read_bytes()
 
@@ -150,7 +150,7 @@ def test_write_is_atomic_and_the_rig_loads_it(setup, tmp_path, monkeypatch):
         cal.write_calibration(rig_file, changed)
     monkeypatch.undo()
     assert calibration_path(rig_file).read_bytes() == before
-    assert load_rig(rig_file).calibration.gain == pytest.approx(res.calibration.gain)
+    assert load_rig(rig_file, calibration=True).calibration.gain == pytest.approx(res.calibration.gain)
 
 
 def test_calibrated_model_applies_skin_fields_footprints_and_camera(setup):
@@ -189,7 +189,7 @@ def test_refit_after_a_job_replaces_a_poor_calibration_and_reports_the_first_act
     assert entry["first_actuation_after_mm"] < entry["first_actuation_before_mm"] / 2, entry
     assert entry["heldout_refit_mm"] < entry["heldout_in_use_mm"]
     assert json.loads((run / "result.json").read_text())["refit"]["adopted"] is True
-    kept = load_rig(rig_file).calibration
+    kept = load_rig(rig_file, calibration=True).calibration
     np.testing.assert_allclose(kept.gain, GAIN, atol=0.05)
     assert str(run) in kept.runs
     f, h = cal.load_shots(rig, rig_file)
