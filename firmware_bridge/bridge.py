@@ -412,7 +412,8 @@ class Bridge:
         return BridgeState(seq=self.seq, stamp_ns=time.time_ns(), mono_ns=int(now_s * 1e9), mode=sup.mode,
                            measured_kpa=[float(x) for x in meas], setpoint_kpa=[float(x) for x in self.setpoint],
                            duty=[float(x) for x in self.duty], settled=bool(self.settled.settled and sup.mode == "active"),
-                           faults=sorted(sup.faults), link_up=self.link.connected and self._handshake == "done")
+                           faults=sorted(sup.faults), link_up=self.link.connected and self._handshake == "done",
+                           estop_source=bounded_name(sup.estop_source), estop_reason=bounded_text(sup.estop_reason))
 
     def _emit(self, ev: SafetyEvent) -> None:
         if self.on_event is not None:

@@ -64,6 +64,8 @@ class Supervisor:
         self.configured = False
         self.active = False
         self.estop = False
+        self.estop_source = ""  # who engaged the emergency stop in force, and why (a job's failure names them)
+        self.estop_reason = ""
         self.faults: dict[str, str] = {}
         self._events: list[SafetyEvent] = []
         self._last_mode = self.mode
@@ -168,6 +170,7 @@ class Supervisor:
     def engage_estop(self, source: str, reason: str) -> None:
         if not self.estop:
             self.estop = True
+            self.estop_source, self.estop_reason = source or "unknown", reason
             self.active = False
             self._events.append(SafetyEvent("fault", "estop", f"emergency stop engaged by {source or 'unknown'}"
                                             + (f": {reason}" if reason else ""), "critical"))
@@ -178,6 +181,7 @@ class Supervisor:
             return False, "a chamber is still above its hard maximum: reset refused"
         if self.estop:
             self.estop = False
+            self.estop_source = self.estop_reason = ""
             self._events.append(SafetyEvent("fault_cleared", "estop", f"emergency stop reset by {source or 'unknown'}"))
         for code in [c for c in self.faults if c.startswith(LATCHED_PREFIXES)]:
             self.clear_fault(code, f"{code} reset by {source or 'unknown'}")

@@ -121,7 +121,7 @@ class ServicePlant(Plant):
                 s = self._state
                 if s is not None:
                     if s.mode in ("fault", "estop"):
-                        raise RigFault(f"bridge is in {s.mode}: {', '.join(s.faults) or 'no fault named'}")
+                        raise RigFault(f"bridge is in {s.mode}: {s.holding()}")
                     if predicate(s):
                         return s
                 if self.should_stop():
@@ -163,7 +163,7 @@ class ServicePlant(Plant):
                 fault = self._take_fault()
                 if fault is not None:  # the bridge faulted after it settled, while the scan was taken
                     raise RigFault(f"bridge went into {fault.mode} during the scan at {np.round(a_kpa, 3).tolist()} kPa "
-                                   f"({', '.join(fault.faults) or 'no fault named'}); the scan does not count")
+                                   f"({fault.holding()}); the scan does not count")
             except _BridgeChanged:
                 recovering = True
                 self.on_wait(f"the bridge went away or restarted during the actuation at "

@@ -188,6 +188,8 @@ class BridgeState(Message):
     settled: bool = False
     faults: list[Name] = []
     link_up: bool = True
+    estop_source: Name = ""  # while in estop: who engaged it (EstopRequest.source) ...
+    estop_reason: Text = ""  # ... and why (EstopRequest.reason)
 
     def __post_init__(self) -> None:
         super().__post_init__()
@@ -195,6 +197,14 @@ class BridgeState(Message):
         for name in ("setpoint_kpa", "duty"):
             if len(getattr(self, name)) != n:
                 raise ValueError(f"`{name}` has {len(getattr(self, name))} values, `measured_kpa` has {n}")
+
+    def holding(self) -> str:
+        """What holds the bridge, for a reason a person reads: the emergency stop (who, why) and the faults."""
+        parts = list(self.faults)
+        if self.mode == "estop":
+            parts.insert(0, f"emergency stop engaged by {self.estop_source or 'unknown'}"
+                         + (f": {self.estop_reason}" if self.estop_reason else " (no reason given)"))
+        return ", ".join(parts) or "no fault named"
 
 
 class SetpointRequest(Message):

@@ -176,8 +176,12 @@ def test_estop_latches_until_reset(rig_factory, stack):
     n = len(rec.states)
     wait_until(lambda: len(rec.states) > n + 10, 5, "ten more ticks")
     assert all(s.mode == "estop" for s in rec.states[n:])
+    # every state says who stopped the rig and why, and so does what a job makes of it
+    assert all((s.estop_source, s.estop_reason) == ("test", "operator") for s in rec.states[n:])
+    assert rec.states[-1].holding() == "emergency stop engaged by test: operator"
     assert bridge.request_estop("reset", "test")[:2] == (True, False)
     wait_until(lambda: not emu.firmware.estop and bridge.supervisor.mode == "inactive", 2, "reset")
+    assert (bridge.last_state.estop_source, bridge.last_state.estop_reason) == ("", "")
 
 
 def test_firmware_watchdog_fires_when_the_host_stops_commanding(rig_factory):

@@ -100,8 +100,11 @@ def test_supervisor_lifecycle_rejections_and_latches():
     assert sup.mode == "inactive"  # back, but not active: a new setpoint is needed
     sup.engage_estop("test", "because")
     assert sup.mode == "estop" and not sup.check_setpoint([1, 1, 1, 1])[0]
+    assert (sup.estop_source, sup.estop_reason) == ("test", "because")
+    sup.engage_estop("other", "again")  # the stop in force keeps its first cause
+    assert (sup.estop_source, sup.estop_reason) == ("test", "because")
     np.testing.assert_allclose(sup.allowed_duty(np.array([0.5] * 4), np.zeros(4)), 0.0)
     sup.reset(np.zeros(4), "test")
-    assert sup.mode == "inactive"
+    assert sup.mode == "inactive" and (sup.estop_source, sup.estop_reason) == ("", "")
     kinds = [(e.kind, e.code) for e in sup.take_events()]
     assert ("fault", "overpressure:chest") in kinds and ("fault", "estop") in kinds

@@ -12,6 +12,7 @@ import json
 import re
 import subprocess
 from dataclasses import dataclass
+from pathlib import Path
 
 import pytest
 
@@ -106,7 +107,8 @@ def test_estop_mid_job_fails_it_safely_and_absent_services_are_named(stack, clie
     wait_until(lambda: progress.actuations(job_id) >= 2, 200, "two actuations")
     client.put(keys.bridge_estop, msg.encode(msg.EstopRequest(action="engage", source="test", reason="hand in rig")))
     res = wait_until(lambda: progress.result(job_id), 120, "the job to end after the estop")
-    assert res.state == "failed" and "estop" in res.reason, res.reason
+    assert res.state == "failed" and "emergency stop engaged by test: hand in rig" in res.reason, res.reason
+    assert "emergency stop engaged by test: hand in rig" in (Path(res.run_dir) / "events.log").read_text()
     replies = list(client.get(keys.bridge_estop, payload=msg.encode(msg.EstopRequest(action="reset", source="test")),
                               timeout=10))
     assert not msg.decode(replies[0].ok.payload.to_bytes(), msg.EstopReply).engaged

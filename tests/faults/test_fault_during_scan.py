@@ -19,10 +19,10 @@ from shared.session import make_zenoh_config, open_session
 A = np.array([2.0, 1.0, 0.0, 0.5])
 
 
-def _state(mode, faults=()):
+def _state(mode, faults=(), **estop):
     z = [0.0] * 4
     return msg.BridgeState(seq=1, stamp_ns=1, mono_ns=1, mode=mode, measured_kpa=A.tolist(), setpoint_kpa=A.tolist(),
-                           duty=z, settled=mode == "active", faults=list(faults))
+                           duty=z, settled=mode == "active", faults=list(faults), **estop)
 
 
 def _feed(plant, state):
@@ -59,3 +59,18 @@ def test_without_a_fault_the_scan_counts_and_an_earlier_fault_is_not_held_agains
     plant._settled_scan = lambda after_ns: plant.frame
     m = plant._actuate(A)
     assert m.points_m.shape == (10, 3)
+
+
+def test_an_estop_fails_the_actuation_saying_who_engaged_it_and_why(plant):
+    stop = _state("estop", estop_source="operator", estop_reason="hand in the rig")
+
+    def scan(after_ns):
+        _feed(plant, stop)
+        return plant.frame
+
+    plant._settled_scan = scan
+    with pytest.raises(RigFault, match=r"during the scan .*\(emergency stop engaged by operator: hand in the rig\)"):
+        plant._actuate(A)
+    # and while waiting for the bridge to settle (the plant's own wait, not the fixture's stand-in)
+    with pytest.raises(RigFault, match=r"bridge is in estop: emergency stop engaged by operator: hand in the rig$"):
+        ServicePlant._wait_state(plant, lambda s: True, 1.0, "a state")
