@@ -20,7 +20,6 @@ from pathlib import Path
 
 import msgspec
 import numpy as np
-import zenoh
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
@@ -29,7 +28,7 @@ from firmware_bridge.bridge import Bridge  # noqa: E402
 from shared import messages as m  # noqa: E402
 from shared.config import ZenohConfig, load_rig  # noqa: E402
 from shared.keys import Keys  # noqa: E402
-from shared.session import make_zenoh_config  # noqa: E402
+from shared.session import ServiceSession, make_zenoh_config  # noqa: E402
 from tests.support import Proc, free_tcp_port, mannequin, wait_until  # noqa: E402
 
 BUSY = "import time\nend = time.monotonic() + {s}\nwhile time.monotonic() < end: pass\n"
@@ -83,7 +82,9 @@ def rtt(router: str, link: str, n: int, tmp: Path) -> tuple[np.ndarray, np.ndarr
     try:
         bridge.wait_for("mannequin bridge: ready", 30)
         empty.wait_for("empty ready", 30)
-        with zenoh.open(make_zenoh_config(ZenohConfig(connect=[router]))) as z:
+        with ServiceSession("bench", keys, make_zenoh_config(ZenohConfig(connect=[router]))) as ss:
+            z = ss.session  # its setpoints name its liveliness token (the bridge holds them while it lives)
+
             def get(key, payload):
                 t = time.perf_counter()
                 replies = [r for r in z.get(key, payload=payload, timeout=5) if r.ok is not None]
@@ -99,7 +100,8 @@ def rtt(router: str, link: str, n: int, tmp: Path) -> tuple[np.ndarray, np.ndarr
             for i in range(n):  # interleaved, so both see the same machine load
                 dt, _ = get(empty_key, b"")
                 a.append(dt)
-                dt, payload = get(keys.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[5.0 + i % 5] * 4)))
+                dt, payload = get(keys.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[5.0 + i % 5] * 4,
+                                                                                  source=ss.service)))
                 assert m.decode(payload, m.SetpointReply).accepted
                 b.append(dt)
         return np.array(a) * 1e3, np.array(b) * 1e3

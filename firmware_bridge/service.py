@@ -4,14 +4,16 @@ Queries and estop puts arrive on FIFO channels and are served on our own threads
 Zenoh callback). Every malformed payload gets one clear error — in the reply and as an Event — is
 counted, and the control loop keeps running. Every event is also a line of the bridge's log (stdout).
 
-The service watches the liveliness tokens of the rig: when the service whose setpoint is in force
-(``source`` of its request, e.g. ``optimizer``) loses its token — it crashed or its machine left the
-network — the bridge vents the rig instead of holding the last pressures.
+The service watches the liveliness tokens of the rig: a setpoint's ``source`` names its sender's token
+(``health/<source>``), and when the sender of the setpoint in force loses it (it crashed or its machine
+left the network), or never shows one, the bridge vents the rig instead of holding the last pressures
+(``owner.py`` has the rule).
 """
 
 from __future__ import annotations
 
 import logging
+import queue
 import sys
 import threading
 import time
@@ -24,6 +26,7 @@ from shared.errors import PayloadError
 from shared.session import ServiceSession
 
 from .bridge import SERVICE, Bridge
+from .owner import OWNER_GRACE_S, Owners, refusal
 
 log = logging.getLogger("mannequin.bridge")
 
@@ -37,6 +40,8 @@ def log_to_stdout() -> None:
         log.setLevel(logging.INFO)
         log.propagate = False
 
+
+OWNER_CHECK_S = 0.1  # between liveliness changes, the owner of the setpoint in force is checked this often
 
 _LEVELS = {"debug": logging.DEBUG, "info": logging.INFO, "warning": logging.WARNING, "error": logging.ERROR,
            "critical": logging.CRITICAL}
@@ -73,8 +78,9 @@ class BridgeService:
         for q, (_, fn) in zip(self._queryables, handlers):
             self._spawn(self._serve_queries, q, fn)
         self._spawn(self._serve_estop_puts)
-        self._present: set[str] = set()
-        self._tokens = session.track(z.liveliness().declare_subscriber(keys.health_all, zenoh.handlers.FifoChannel(64),
+        self.owners = Owners(OWNER_GRACE_S)
+        self._token_changes: queue.SimpleQueue = queue.SimpleQueue()  # the callback only queues (no Zenoh calls)
+        self._tokens = session.track(z.liveliness().declare_subscriber(keys.health_all, self._token_changes.put,
                                                                        history=True))
         self._spawn(self._watch_liveliness)
 
@@ -148,11 +154,20 @@ class BridgeService:
         except PayloadError as exc:
             self.bridge.count_bad_payload("bridge/setpoint", str(exc))
             return m.SetpointReply(accepted=False, reason=str(exc))
-        ok, reason, sp = self.bridge.request_setpoint(req.pressure_kpa, req.source)
+        if why := refusal(req.source, self.ss.keys):
+            ok, reason, sp = False, why, []
+        else:
+            ok, reason, sp = self.bridge.request_setpoint(req.pressure_kpa, req.source)
         if not ok:
             self._publish_event(m.Event(stamp_ns=time.time_ns(), service=SERVICE, kind="rejected",
-                                        code="setpoint_rejected", message=f"from {req.source or '?'}: {reason}",
+                                        code="setpoint_rejected", message=m.bounded_text(f"from {req.source or '?'}: "
+                                                                                         f"{reason}"),
                                         severity="warning"))
+        elif req.source not in self.owners.present:  # taken: its token may still be on its way
+            reason = (f"accepted, but no liveliness token health/{req.source} is present: the rig is vented unless "
+                      f"it appears within {OWNER_GRACE_S:g} s")
+            self._publish_event(m.Event(stamp_ns=time.time_ns(), service=SERVICE, kind="warning", code="owner_unseen",
+                                        message=reason, severity="warning"))
         return m.SetpointReply(accepted=ok, reason=reason, request_id=req.request_id, setpoint_kpa=sp)
 
     def _estop(self, payload: bytes, where: str) -> m.EstopReply:
@@ -187,26 +202,31 @@ class BridgeService:
 
     # -- presence -----------------------------------------------------------------------------------
     def _watch_liveliness(self) -> None:
-        try:
-            for sample in self._tokens:
-                try:
-                    name = self.ss.keys.service_of_health_key(str(sample.key_expr))
-                except ValueError:
-                    continue
-                if sample.kind == zenoh.SampleKind.PUT:
-                    self._present.add(name)
-                    continue
-                self._present.discard(name)
-                self.owner_left(name)
-        except Exception as exc:  # the channel ends when close() undeclares it
-            self._failed("liveliness of the setpoint owners", exc)
+        """Token changes in, and a vent when the owner of the setpoint in force is not present (owner.py)."""
+        while not self._closing:
+            try:
+                sample = self._token_changes.get(timeout=OWNER_CHECK_S)
+            except queue.Empty:
+                sample = None
+            try:
+                if sample is not None:
+                    try:
+                        name = self.ss.keys.service_of_health_key(str(sample.key_expr))
+                    except ValueError:
+                        continue
+                    self.owners.token(name, sample.kind == zenoh.SampleKind.PUT)
+                self.check_owner()
+            except Exception as exc:  # a bug here must not end the watch: said once, and it carries on
+                self._failed("the watch of the setpoint owner's liveliness", exc)
 
-    def owner_left(self, name: str) -> None:
-        """``name`` lost its liveliness token: vent if its setpoint is the one in force."""
+    def check_owner(self) -> None:
+        """Vent if the sender of the setpoint in force lost its liveliness token, or never showed one."""
         b = self.bridge
-        if name and name == b.setpoint_source:
-            b.request_vent(SERVICE, f"{name} vanished (its liveliness token went away) while its setpoint "
-                                    f"{[round(float(x), 2) for x in b.setpoint]} kPa was in force")
+        owner = b.setpoint_source
+        why = self.owners.check(owner, time.monotonic())
+        if why:
+            b.request_vent(SERVICE, f"{why} while its setpoint {[round(float(x), 2) for x in b.setpoint]} kPa "
+                                    "was in force")
 
     def _on_status(self, query) -> m.ServiceStatus:
         info = self.bridge.status()

@@ -852,7 +852,7 @@ def rig_plant(rig: RigConfig, args, say: Callable[[str], None], should_stop: Cal
         if job.get("state") in ("queued", "running", "paused"):
             raise ServiceUnavailable(f"the optimizer is running job {job.get('job_id')} on rig {rig.name!r}: "
                                      "calibrate once it has ended (or cancel it)")
-        plant = ServicePlant(rig, ss.session, on_wait=lambda why: say(why or "resumed"), should_stop=should_stop)
+        plant = ServicePlant(rig, ss, on_wait=lambda why: say(why or "resumed"), should_stop=should_stop)
     except BaseException:
         ss.close()
         raise

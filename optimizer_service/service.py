@@ -208,7 +208,7 @@ class OptimizerService:
             return self._refuse(f"cannot resume {req.run_dir}: {exc}")
 
     def _start(self, spec: JobSpec, target: Mesh | None, run: RunFolder, *, resume: bool) -> msg.JobReply:
-        plant = ServicePlant(self.rig, self.ss.session)
+        plant = ServicePlant(self.rig, self.ss)
         publish = lambda p: self.progress.put(msg.encode(p))  # noqa: E731
         try:
             note = lambda text: self._job_event(spec.job_id, text)  # noqa: E731

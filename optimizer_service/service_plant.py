@@ -21,7 +21,7 @@ from shared import messages as msg
 from shared.config import RigConfig
 from shared.errors import PayloadError, ServiceUnavailable
 from shared.keys import Keys
-from shared.session import services_present
+from shared.session import ServiceSession, services_present
 from shared.units import now_ns
 
 from .plant import Measurement, Plant, PlantError
@@ -49,12 +49,17 @@ def services_missing(session: zenoh.Session, keys: Keys, names=REQUIRED_SERVICES
 
 
 class ServicePlant(Plant):
-    """Drives the rig over Zenoh. ``session`` is an open ``zenoh.Session`` the caller owns."""
+    """Drives the rig over Zenoh through ``session``, an open ``ServiceSession`` the caller owns.
 
-    def __init__(self, rig: RigConfig, session: zenoh.Session, *, on_wait: Callable[[str], None] | None = None,
+    Its setpoints name the session's liveliness token as their ``source`` (``session.service``): the bridge
+    holds them only while that token lives, so a client that dies, whichever it is, leaves the rig vented.
+    """
+
+    def __init__(self, rig: RigConfig, session: ServiceSession, *, on_wait: Callable[[str], None] | None = None,
                  should_stop: Callable[[], bool] | None = None, sampler: Sampler | None = None):
         super().__init__(rig)
-        self.session = session
+        self.session = session.session
+        self.owner = session.service  # the liveliness token the bridge watches while our setpoint is in force
         self.keys = Keys(rig.name)
         self.cfg = rig.jobs
         self.on_wait = on_wait or (lambda why: None)
@@ -66,13 +71,13 @@ class ServicePlant(Plant):
         self._state_cond = threading.Condition()
         self.bad_states = 0  # bridge/state payloads that did not decode (skipped, counted)
         # bridge/state arrives at the control rate: the callback only decodes and stores (no Zenoh calls)
-        self._sub = session.declare_subscriber(self.keys.bridge_state, self._on_state)
+        self._sub = self.session.declare_subscriber(self.keys.bridge_state, self._on_state)
         self.last_state: msg.BridgeState | None = None
         # the bridge's presence: every loss or return of its liveliness token counts as a change
         self._bridge_present: bool | None = None
         self.bridge_changes = 0
-        self._token_sub = session.liveliness().declare_subscriber(self.keys.health("bridge"), self._on_bridge_token,
-                                                                  history=True)
+        self._token_sub = self.session.liveliness().declare_subscriber(self.keys.health("bridge"),
+                                                                       self._on_bridge_token, history=True)
 
     # -- state stream ---------------------------------------------------------------------------------
     def _on_state(self, sample) -> None:
@@ -236,7 +241,7 @@ class ServicePlant(Plant):
                 time.sleep(0.25)
 
     def _command_once(self, a_kpa) -> msg.SetpointReply:
-        req = msg.SetpointRequest(pressure_kpa=[float(x) for x in a_kpa], source="optimizer",
+        req = msg.SetpointRequest(pressure_kpa=[float(x) for x in a_kpa], source=self.owner,
                                   request_id=uuid.uuid4().hex[:12])
         replies = list(self.session.get(self.keys.bridge_setpoint, payload=msg.encode(req),
                                         timeout=self.cfg.setpoint_timeout_s))
@@ -371,7 +376,7 @@ class ServicePlant(Plant):
         vent_key = getattr(self.keys, "bridge_vent", None)
         vent_msg = getattr(msg, "VentRequest", None)
         if vent and vent_key is not None and vent_msg is not None:
-            req = vent_msg(source="optimizer", reason="the job ended")
+            req = vent_msg(source=self.owner, reason="the job ended")
             for r in self.session.get(vent_key, payload=msg.encode(req), timeout=self.cfg.setpoint_timeout_s):
                 if r.ok is None:
                     raise PlantError(f"bridge refused the vent: {r.err.payload.to_bytes().decode(errors='replace')}")

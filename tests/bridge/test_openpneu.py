@@ -358,7 +358,7 @@ def test_bridge_and_openpneu_emulator_processes_over_zenoh(router, tmp_path):
     from shared import messages as m
     from shared.config import DEFAULT_RIG, ZenohConfig
     from shared.keys import Keys
-    from shared.session import make_zenoh_config
+    from shared.session import ServiceSession, make_zenoh_config
     from tests.bridge.test_service import _query
     from tests.support import Proc, mannequin
 
@@ -374,7 +374,8 @@ def test_bridge_and_openpneu_emulator_processes_over_zenoh(router, tmp_path):
         bridge = Proc(mannequin("bridge", "--rig", str(rig_file), "--port", link, "--rate-hz", "60", "--connect", router),
                       "bridge", tmp_path)
         bridge.wait_for(r"mannequin bridge: ready", 30)
-        with zenoh.open(make_zenoh_config(ZenohConfig(connect=[router]))) as z:
+        with ServiceSession("client-test", keys, make_zenoh_config(ZenohConfig(connect=[router]))) as ss:
+            z = ss.session  # its setpoint names its liveliness token: the bridge holds it while that lives
             sub = z.declare_subscriber(keys.bridge_state, zenoh.handlers.RingChannel(8))
 
             def newest():
@@ -391,7 +392,8 @@ def test_bridge_and_openpneu_emulator_processes_over_zenoh(router, tmp_path):
                 return last[0] is not None and pred(last[0])
 
             wait_until(lambda: state_is(lambda s: s.mode == "inactive"), 20, "bridge inactive on the bus")
-            ok = _query(z, keys.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[8, 6, 4, 9])), m.SetpointReply)
+            ok = _query(z, keys.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[8, 6, 4, 9], source=ss.service)),
+                        m.SetpointReply)
             assert ok.accepted, ok
             wait_until(lambda: state_is(lambda s: s.settled and s.setpoint_kpa == [8, 6, 4, 9]), 20, "settled")
             st_ = _query(z, keys.bridge_status, b"", m.ServiceStatus)

@@ -10,7 +10,7 @@ import zenoh
 from shared import messages as m
 from shared.config import DEFAULT_RIG, ZenohConfig, calibration_path
 from shared.keys import Keys
-from shared.session import make_zenoh_config
+from shared.session import ServiceSession, make_zenoh_config
 from tests.support import ROOT, Proc, mannequin, wait_until
 
 KEYS = Keys("sim")
@@ -38,7 +38,8 @@ def test_bridge_and_emulator_processes_over_zenoh(router, tmp_path):
                       "bridge", tmp_path)
         bridge.wait_for(r"mannequin bridge: ready", 30)
         conf = make_zenoh_config(ZenohConfig(connect=[router]))
-        with zenoh.open(conf) as z:
+        with ServiceSession("client-test", KEYS, conf) as ss:  # its setpoints name its token: the bridge's owner
+            z = ss.session
             states: list[m.BridgeState] = []
             events: list[m.Event] = []
             lock = threading.Lock()
@@ -57,14 +58,18 @@ def test_bridge_and_emulator_processes_over_zenoh(router, tmp_path):
             wait_until(lambda: [str(r.ok.key_expr) for r in z.liveliness().get(KEYS.health("bridge"), timeout=1)
                                 if r.ok] == [KEYS.health("bridge")], 10, "the bridge's liveliness token")
 
+            anonymous = _query(z, KEYS.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[8, 6, 4, 9])),
+                               m.SetpointReply)
+            assert not anonymous.accepted and "names no liveliness token" in anonymous.reason, anonymous
             ok = _query(z, KEYS.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[8, 6, 4, 9],
-                                                                            request_id="a")), m.SetpointReply)
+                                                                            source=ss.service, request_id="a")),
+                        m.SetpointReply)
             assert ok.accepted and ok.request_id == "a" and ok.setpoint_kpa == [8, 6, 4, 9], ok
             wait_until(lambda: (s := drain()) is not None and s.settled and s.setpoint_kpa == [8, 6, 4, 9],
                        20, "settled state over Zenoh")
 
-            bad = _query(z, KEYS.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[10, 8, 6, 30])),
-                         m.SetpointReply)
+            bad = _query(z, KEYS.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=[10, 8, 6, 30],
+                                                                             source=ss.service)), m.SetpointReply)
             assert not bad.accepted and "belly" in bad.reason and "outside its limits" in bad.reason
             garbage = _query(z, KEYS.bridge_setpoint, b"\x93\xff not msgpack", m.SetpointReply)
             assert not garbage.accepted and "SetpointRequest" in garbage.reason
@@ -74,6 +79,7 @@ def test_bridge_and_emulator_processes_over_zenoh(router, tmp_path):
             st = _query(z, KEYS.bridge_status, b"", m.ServiceStatus)
             assert st.service == "bridge" and st.info["firmware"]["n_channels"] == 4
             assert st.info["counters"]["bad_payloads"] == 1 and st.info["counters"]["rejected_setpoints"] == 1
+            assert st.info["setpoint_source"] == "client-test"
             assert st.info["link"]["frames"] > 0
 
             z.put(KEYS.bridge_estop, m.encode(m.EstopRequest(action="engage", source="test")))

@@ -1,7 +1,7 @@
 """Venting: from any mode (a latched fault included), after a fault mid-job, and when the setpoint's owner dies.
 
-Emulator on a real pty and the bridge in-process; the owner test adds a router, the bridge's Zenoh face
-and an "optimizer" in its own process that is killed with SIGKILL.
+Emulator on a real pty and the bridge in-process; the owner test adds a router, the bridge's Zenoh face,
+a client commanding through ServicePlant and an idle optimizer, each in its own process killed with SIGKILL.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from firmware_bridge.owner import OWNER_GRACE_S
 from firmware_bridge.service import BridgeService
 from shared import messages as m
 from shared.keys import Keys
@@ -88,30 +89,57 @@ def test_vent_under_estop_waits_for_the_reset(rig_factory, stack):
     wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_BOUND_S, "vented after the reset")
 
 
-OWNER = textwrap.dedent("""
+# A client commanding through the public plant interface, as `mannequin calibrate` does: its setpoints name
+# its session's liveliness token (argv[2]), not a name typed by hand.
+CLIENT = textwrap.dedent("""
     import sys, time
-    from shared import messages as m
+    from optimizer_service.plant import PlantError
+    from optimizer_service.service_plant import ServicePlant
+    from shared.config import load_rig
     from shared.keys import Keys
     from shared.session import ServiceSession, make_zenoh_config
+    rig = load_rig()
     conf = make_zenoh_config(mode="client", connect=[sys.argv[1]], listen=[])
-    with ServiceSession("optimizer", Keys("sim"), conf) as ss:
-        req = m.SetpointRequest(pressure_kpa=[6.0, 4.0, 4.0, 6.0], source="optimizer")
+    with ServiceSession(sys.argv[2], Keys(rig.name), conf) as ss:
+        plant = ServicePlant(rig, ss)
         while True:
-            replies = [r for r in ss.session.get(Keys("sim").bridge_setpoint, payload=m.encode(req), timeout=2) if r.ok]
-            if replies and m.decode(replies[0].ok.payload.to_bytes(), m.SetpointReply).accepted:
+            try:
+                plant.command([6.0, 4.0, 4.0, 6.0])
                 break
-            time.sleep(0.2)
+            except PlantError:  # a fresh session's first query may find no route yet
+                time.sleep(0.2)
         print("setpoint accepted", flush=True)
         time.sleep(3600)
 """)
 
+# Another service that is merely present (an idle optimizer): its death is not the rig's business.
+BYSTANDER = textwrap.dedent("""
+    import sys, time
+    from shared.keys import Keys
+    from shared.session import ServiceSession, make_zenoh_config
+    with ServiceSession(sys.argv[2], Keys("sim"), make_zenoh_config(mode="client", connect=[sys.argv[1]], listen=[])):
+        print("present", flush=True)
+        time.sleep(3600)
+""")
 
-def test_the_bridge_vents_when_the_optimizer_dies_mid_job(router, tmp_path):
+
+def _child(script, router, name):
+    return subprocess.Popen([sys.executable, "-c", script, router, name], cwd=ROOT, stdout=subprocess.PIPE, text=True)
+
+
+def _kill(proc):
+    proc.send_signal(signal.SIGKILL)  # a crash: no safe end of its own
+    proc.wait(5)
+
+
+def test_the_bridge_vents_when_the_client_that_commands_it_dies_and_only_then(router, tmp_path):
+    """kill -9 of an optimizer during a calibration leaves the calibration's setpoint alone; kill -9 of the
+    calibrating client vents; a setpoint from a source without a token is vented after the grace."""
     rig = make_rig(tmp_path)
     rec = Recorder()
     emu = Emulator(rig).start()
     service = None
-    owner = None
+    children = []
     try:
         conf = make_zenoh_config(mode="client", connect=[router], listen=[])
         service = BridgeService(rig, ServiceSession("bridge", Keys("sim"), conf))
@@ -119,18 +147,43 @@ def test_the_bridge_vents_when_the_optimizer_dies_mid_job(router, tmp_path):
         bridge.on_event = lambda e: (rec.event(e), service._publish_event(e))
         service.start()
         wait_until(lambda: bridge.supervisor.mode == "inactive", 10, "bridge handshake")
-        owner = subprocess.Popen([sys.executable, "-c", OWNER, router], cwd=ROOT, stdout=subprocess.PIPE, text=True)
-        assert owner.stdout.readline().strip() == "setpoint accepted"
-        wait_until(lambda: (s := bridge.last_state) is not None and s.settled, 60, "settled at the job's setpoint")
-        assert bridge.setpoint_source == "optimizer" and _true_max(emu) > 5.0
-        owner.send_signal(signal.SIGKILL)  # a crash: no safe end of its own
-        owner.wait(5)
-        wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_BOUND_S + 5, "0 kPa after the optimizer died")
+        optimizer = _child(BYSTANDER, router, "optimizer")
+        children.append(optimizer)
+        assert optimizer.stdout.readline().strip() == "present"
+        wait_until(lambda: "optimizer" in service.owners.present, 10, "the optimizer's token at the bridge")
+        client = _child(CLIENT, router, "client-calibrate")
+        children.append(client)
+        assert client.stdout.readline().strip() == "setpoint accepted"
+        wait_until(lambda: (s := bridge.last_state) is not None and s.settled, 60, "settled at the client's setpoint")
+        assert bridge.setpoint_source == "client-calibrate" and _true_max(emu) > 5.0
+
+        _kill(optimizer)  # an optimizer restart during a calibration
+        wait_until(lambda: "optimizer" not in service.owners.present, 10, "the optimizer's token to go")
+        seq = bridge.seq
+        wait_until(lambda: bridge.seq >= seq + 2 * rig.control.rate_hz, 10, "two more seconds of control ticks")
+        assert "vent" not in rec.codes() and bridge.setpoint_source == "client-calibrate"
+        assert bridge.supervisor.mode == "active" and _true_max(emu) > 5.0
+
+        _kill(client)
+        wait_until(lambda: _true_max(emu) <= VENTED_KPA, VENT_BOUND_S + 5, "0 kPa after the client died")
         vents = [e for e in rec.events if e.code == "vent"]
-        assert vents and "optimizer vanished" in vents[0].message
+        assert vents and "client-calibrate vanished" in vents[0].message, vents
+        wait_until(lambda: "vented" in rec.codes("info"), 5, "the vented event")
+
+        # a source that names a token nobody holds: taken (a token can lag its setpoint), vented after the grace
+        z = service.ss.session
+        req = m.SetpointRequest(pressure_kpa=[3.0, 0.0, 0.0, 0.0], source="ghost")
+        reply = m.decode(next(iter(z.get(Keys("sim").bridge_setpoint, payload=m.encode(req), timeout=5))).ok
+                         .payload.to_bytes(), m.SetpointReply)
+        assert reply.accepted and "vented unless it appears within" in reply.reason, reply
+        wait_until(lambda: any(e.code == "vent" and "ghost has no liveliness token" in e.message for e in rec.events),
+                   OWNER_GRACE_S + 5, "the vent of the ownerless setpoint")
+        assert bridge.setpoint_source == ""
     finally:
-        if owner is not None and owner.poll() is None:
-            owner.kill()
+        for child in children:
+            if child.poll() is None:
+                child.kill()
+                child.wait(5)
         if service is not None:
             service.close()
         emu.stop()

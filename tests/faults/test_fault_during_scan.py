@@ -14,7 +14,8 @@ import pytest
 from optimizer_service.service_plant import RigFault, ServicePlant
 from shared import messages as msg
 from shared.config import ZenohConfig, load_rig
-from shared.session import make_zenoh_config, open_session
+from shared.keys import Keys
+from shared.session import ServiceSession, make_zenoh_config
 
 A = np.array([2.0, 1.0, 0.0, 0.5])
 
@@ -31,8 +32,10 @@ def _feed(plant, state):
 
 @pytest.fixture
 def plant():
-    session = open_session(make_zenoh_config(ZenohConfig(mode="peer", listen=[], connect=[])))
-    p = ServicePlant(load_rig(), session)
+    rig = load_rig()
+    session = ServiceSession("optimizer", Keys(rig.name), make_zenoh_config(ZenohConfig(mode="peer", listen=[],
+                                                                                        connect=[])))
+    p = ServicePlant(rig, session)
     frame = SimpleNamespace(points_np=lambda: np.zeros((10, 3)), normals=None)
     p.command = lambda a: None
     p._wait_state = lambda *args, **kwargs: _state("active")
