@@ -11,9 +11,10 @@ import shutil
 import pytest
 import zenoh
 
-from shared.session import make_zenoh_config
+from shared.keys import Keys
+from shared.session import make_zenoh_config, services_present
 from tests.deploy import lab
-from tests.support import free_tcp_port
+from tests.support import free_tcp_port, wait_until
 
 CONFIGS = sorted(lab.ZENOH_DIR.glob("*.json5"))
 
@@ -109,4 +110,67 @@ def test_router_runs_from_its_config_file(tmp_path):
     try:
         assert f"listening on tcp/127.0.0.1:{port}" in router.output
     finally:
+        assert router.stop() == 0, router.output
+
+
+# For each role: the liveliness tokens it may declare, and ones it must not (another role's presence).
+TOKENS = {
+    "bridge": ({"bridge"}, {"optimizer", "scanner", "client-calibrate"}),
+    "sim": ({"sim", "emulator"}, {"bridge", "optimizer"}),
+    "scanner": ({"scanner"}, {"bridge", "optimizer"}),
+    "optimizer": ({"optimizer"}, {"bridge", "scanner", "client-calibrate"}),
+    "operator": ({"client-calibrate", "client-4711", "vent", "status"}, {"optimizer", "bridge", "scanner", "sim"}),
+    "monitor": ({"monitor", "status"}, {"optimizer", "bridge", "client-calibrate", "vent"}),
+}
+
+
+def _acl_session(tmp_path, role: str, endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config.from_file(str(lab.ZENOH_DIR / "client-acl.json5"))
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    for item in lab.acl_user(role):
+        key, _, value = item.partition("=")
+        conf.insert_json5(key, value)
+    return zenoh.open(conf)
+
+
+def test_acl_binds_each_liveliness_token_to_its_role(tmp_path):
+    """Presence decides who owns the rig (the bridge vents when its setpoint's sender loses its token), so a
+    role's copy of another's token must never reach anyone: neither show a service that is not there, nor
+    keep one present that has gone."""
+    port = free_tcp_port()
+    endpoint = f"tcp/127.0.0.1:{port}"
+    cfg = lab.derive("router-acl.json5", tmp_path / "router-acl.json5",
+                     {"/etc/mannequin/zenoh-users.txt": str(lab.users_file(tmp_path))})
+    router = lab.start_router(lab.local, cfg, endpoint, tmp_path)
+    sessions = {}
+    try:
+        watcher = sessions["watcher"] = _acl_session(tmp_path, "monitor", endpoint)
+        for role, (own, forged) in TOKENS.items():
+            keys = Keys(f"acl-{role}")  # a rig of its own: what shows there was declared by this role alone
+            s = sessions[role] = _acl_session(tmp_path, role, endpoint)
+            # the forged first: on one link they arrive before the own ones, if the router lets them through
+            tokens = [s.liveliness().declare_token(keys.health(n)) for n in sorted(forged) + sorted(own)]
+            seen = wait_until(lambda: own <= (p := set(services_present(watcher, keys, 0.5))) and p, 20,
+                              f"the {role}'s own tokens")
+            assert seen == own, (role, seen)
+            assert len(tokens) == len(own) + len(forged)  # held until here
+
+        # nor keep another's presence alive: a monitor's copy of the calibrating client's token (the owner
+        # of the setpoint in force) must not hide that client's death from the bridge
+        keys = Keys("acl-owner")
+        changes = []
+        sub = watcher.liveliness().declare_subscriber(keys.health_all, lambda s: changes.append(
+            (keys.service_of_health_key(str(s.key_expr)), s.kind == zenoh.SampleKind.PUT)), history=True)
+        owner = sessions["operator"].liveliness().declare_token(keys.health("client-calibrate"))
+        wait_until(lambda: ("client-calibrate", True) in changes, 20, "the client's token")
+        forged = sessions["monitor"].liveliness().declare_token(keys.health("client-calibrate"))
+        marker = sessions["monitor"].liveliness().declare_token(keys.health("monitor"))  # after the forged one
+        wait_until(lambda: ("monitor", True) in changes, 20, "the monitor's own token")
+        owner.undeclare()  # the client ends (or dies): its presence must go, whoever else claims the name
+        wait_until(lambda: ("client-calibrate", False) in changes, 20, "the client's token to go")
+        sub.undeclare()
+        assert forged is not None and marker is not None  # held until here
+    finally:
+        for s in reversed(list(sessions.values())):
+            s.close()
         assert router.stop() == 0, router.output

@@ -1,5 +1,6 @@
-"""Issue 18.7: access control against the real bridge (not a stand-in): a monitor can neither set a pressure
-nor engage or reset the emergency stop; an operator can do all three.
+"""Access control against the real bridge (not a stand-in): a monitor can neither set a pressure nor engage or
+reset the emergency stop; an operator can do all three; a monitor's copy of the operator client's liveliness
+token does not keep that client's setpoint held once the client is gone.
 
 A router with deploy/zenoh/router-acl.json5, the real ``mannequin sim`` (emulated microcontroller on a pty)
 and ``mannequin bridge`` logged in with their roles; the test's own clients log in as monitor and operator.
@@ -16,6 +17,9 @@ from shared.keys import Keys
 from tests.deploy import lab
 from tests.e2e.stack import write_test_rig
 from tests.support import Proc, free_tcp_port, mannequin, wait_until
+
+
+OWNER = "client-acl-test"  # the operator's client: a token name the operator role may declare
 
 
 def _client_config(tmp, role: str, endpoint: str):
@@ -78,8 +82,13 @@ def test_monitor_cannot_command_the_real_bridge_and_an_operator_can(tmp_path):
             s = states.after(first.stamp_ns)
             assert s.mode == "inactive" and s.setpoint_kpa == [0.0] * rig.k, s
 
+            # the operator's client owns its setpoint by its liveliness token; the monitor's copy of that token
+            # is dropped by the router (deploy/zenoh: each role declares only its own tokens)
+            owner = operator.liveliness().declare_token(keys.health(OWNER))
+            forged = monitor.liveliness().declare_token(keys.health(OWNER))
+
             # the operator: the setpoint is applied, the estop engages ...
-            replies = _setpoint(operator, keys, [2.0] * rig.k, "operator")
+            replies = _setpoint(operator, keys, [2.0] * rig.k, OWNER)
             assert len(replies) == 1 and msg.decode(replies[0].ok.payload.to_bytes(), msg.SetpointReply).accepted
             wait_until(lambda: (s := states.newest()).mode == "active" and s.setpoint_kpa == [2.0] * rig.k, 20,
                        "the operator's setpoint in force")
@@ -96,6 +105,13 @@ def test_monitor_cannot_command_the_real_bridge_and_an_operator_can(tmp_path):
             wait_until(lambda: states.newest().mode != "estop", 20, "the estop reset")
             bridge_log = procs[2].output  # every estop and rejected setpoint is a line there, with its source
             assert "by monitor" not in bridge_log and "from monitor" not in bridge_log, bridge_log[-2000:]
+
+            # the client goes: its setpoint is vented, though the monitor still "holds" a copy of its token
+            assert states.newest().setpoint_kpa == [2.0] * rig.k
+            owner.undeclare()
+            wait_until(lambda: states.newest().setpoint_kpa == [0.0] * rig.k, 20, "the vent after the owner went")
+            procs[2].wait_for(rf"vent requested by bridge \({OWNER} vanished", 10)
+            assert forged is not None  # held until here
         finally:
             states.sub.undeclare()
             monitor.close()
