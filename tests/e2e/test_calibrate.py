@@ -149,3 +149,31 @@ def test_the_next_job_plans_on_the_calibration_and_refits_it_after(stack, client
     assert 2 <= refit["actuations_fit"] <= 3 + job_fit, refit
     assert (calibration_path(model_rig).read_bytes() != before) == refit["adopted"], refit
     stack.procs["optimizer"].wait_for(r"refit: .*prediction error at the job's first actuation", 30)
+
+
+def _bridge_status(client, keys) -> dict:
+    replies = [r for r in client.get(keys.bridge_status, timeout=10) if r.ok is not None]
+    return msg.decode(replies[0].ok.payload.to_bytes(), msg.ServiceStatus).info
+
+
+def test_kill_9_of_calibrate_vents_the_rig_and_an_optimizer_restart_during_it_does_not(stack, client, keys, model_rig):
+    """The calibration's setpoints are its own (source client-calibrate, its session's token): the bridge holds
+    them through an optimizer restart and vents them when calibrate dies. Last in the module: the restarted
+    optimizer has the calibration from its start (the test above needs one started before it existed)."""
+    written = calibration_path(model_rig)
+    before = written.read_bytes() if written.is_file() else None
+    p = calibrate(stack, model_rig, "calibrate-kill")
+    try:
+        p.wait_for(r"fit 1/3: a = ", 300)
+        stack.kill("optimizer")  # kill -9 and a restart, as the launcher would do
+        stack.start("optimizer")
+        p.wait_for(r"fit 2/3: a = ", 300)  # not vented under it: the sequence carries on
+        wait_until(lambda: _bridge_status(client, keys)["setpoint_source"] == "client-calibrate"
+                   and max(_bridge_status(client, keys)["setpoint_kpa"]) > 0, 60, "calibrate's third setpoint in force")
+    finally:
+        p.signal(signal.SIGKILL)  # a crash: no vent of its own
+        p.popen.wait(10)
+    stack.procs["bridge"].wait_for(r"client-calibrate vanished \(its liveliness token went away\)", 30)
+    tol = load_rig(stack.rig_path).jobs.rest_tol_kpa
+    wait_until(lambda: np.max(np.abs(bridge_measured_kpa(client, keys))) <= tol, 60, "the rig vented")
+    assert (written.read_bytes() if written.is_file() else None) == before
