@@ -65,6 +65,8 @@ class Supervisor:
         self.configured = False
         self.active = False
         self.estop = False
+        self.estop_source = ""  # who engaged the emergency stop in force, and why (a job's failure names them)
+        self.estop_reason = ""
         self.faults: dict[str, str] = {}
         self.waiting = ""  # what an unconfigured bridge waits for (a device not there yet), "" if nothing
         self._events: list[SafetyEvent] = []
@@ -176,6 +178,7 @@ class Supervisor:
     def engage_estop(self, source: str, reason: str) -> None:
         if not self.estop:
             self.estop = True
+            self.estop_source, self.estop_reason = source or "unknown", reason
             self.active = False
             self._events.append(SafetyEvent("fault", "estop", f"emergency stop engaged by {source or 'unknown'}"
                                             + (f": {reason}" if reason else ""), "critical"))
@@ -186,6 +189,7 @@ class Supervisor:
             return False, "a chamber is still above its hard maximum: reset refused"
         if self.estop:
             self.estop = False
+            self.estop_source = self.estop_reason = ""
             self._events.append(SafetyEvent("fault_cleared", "estop", f"emergency stop reset by {source or 'unknown'}"))
         for code in [c for c in self.faults if c.startswith(LATCHED_PREFIXES)]:
             self.clear_fault(code, f"{code} reset by {source or 'unknown'}")

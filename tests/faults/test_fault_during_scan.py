@@ -20,7 +20,8 @@ from optimizer_service.plant import PlantError
 from optimizer_service.service_plant import FAULT_REDOS, RigFault, ServicePlant
 from shared import messages as msg
 from shared.config import ZenohConfig, load_rig
-from shared.session import make_zenoh_config, open_session
+from shared.keys import Keys
+from shared.session import ServiceSession, make_zenoh_config
 from shared.units import now_ns
 from tests.support import wait_until
 
@@ -29,10 +30,10 @@ STALE_TEXT = "no sensor report for 1012 ms (limit 1000 ms)"
 A = np.array([2.0, 1.0, 0.0, 0.5])
 
 
-def _state(mode, faults=(), stamp_ns=1):
+def _state(mode, faults=(), stamp_ns=1, **estop):
     z = [0.0] * 4
     return msg.BridgeState(seq=1, stamp_ns=stamp_ns, mono_ns=1, mode=mode, measured_kpa=A.tolist(),
-                           setpoint_kpa=A.tolist(), duty=z, settled=mode == "active", faults=list(faults))
+                           setpoint_kpa=A.tolist(), duty=z, settled=mode == "active", faults=list(faults), **estop)
 
 
 def _sample(message):
@@ -70,9 +71,10 @@ class Stream:
 
 @pytest.fixture
 def plant():
-    session = open_session(make_zenoh_config(ZenohConfig(mode="peer", listen=[], connect=[])))
     rig = load_rig()
     rig = msgspec.structs.replace(rig, jobs=msgspec.structs.replace(rig.jobs, pause_timeout_s=2.0))
+    session = ServiceSession("optimizer", Keys(rig.name), make_zenoh_config(ZenohConfig(mode="peer", listen=[],
+                                                                                        connect=[])))
     p = ServicePlant(rig, session)
     frame = SimpleNamespace(points_np=lambda: np.zeros((10, 3)), normals=None)
     p.command = lambda a: None
@@ -219,3 +221,18 @@ def test_a_setpoint_refused_for_another_reason_fails_at_once(plant):
     plant.command = command
     with pytest.raises(PlantError, match="above its max_kpa"):
         plant._actuate(A)
+
+
+def test_an_estop_fails_the_actuation_saying_who_engaged_it_and_why(plant):
+    stop = _state("estop", estop_source="operator", estop_reason="hand in the rig")
+
+    def scan(after_ns):
+        _feed(plant, stop)
+        return plant.frame
+
+    plant._settled_scan = scan
+    with pytest.raises(RigFault, match=r"during the scan .*\(emergency stop engaged by operator: hand in the rig\)"):
+        plant._actuate(A)
+    # and while waiting for the bridge to settle (the plant's own wait, not the fixture's stand-in)
+    with pytest.raises(RigFault, match=r"bridge went into estop while waiting for a state \(emergency stop engaged by operator: hand in the rig\)$"):
+        ServicePlant._wait_state(plant, lambda s: True, 1.0, "a state")
