@@ -174,7 +174,10 @@ def fuse_frames(frames_scanner_m: list[np.ndarray], cell_m: float = 0.001, how: 
         return np.empty((0, 3))
     cell_angle = cell_m / float(np.median(pts[:, 2]))
     ij = np.floor(pts[:, :2] / pts[:, 2:3] / cell_angle).astype(np.int64)
-    _, cell = np.unique(ij, axis=0, return_inverse=True)
+    ij -= ij.min(axis=0)
+    # one int64 key per cell, row-major like the (i, j) pairs: np.unique(axis=0) on the pairs sorted
+    # them as void records, 0.5 s of a capture's CPU
+    _, cell = np.unique(ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1], return_inverse=True)
     cell = cell.reshape(-1)
     n_cells = int(cell.max()) + 1
     slot = cell * n + which  # one (cell, frame) pair
@@ -186,4 +189,17 @@ def fuse_frames(frames_scanner_m: list[np.ndarray], cell_m: float = 0.001, how: 
     per[~seen] = np.nan
     keep = seen.sum(axis=1) >= max(1, math.ceil(min_share * n))
     per = per[keep]
-    return np.nanmedian(per, axis=1) if how == "median" else np.nanmean(per, axis=1)
+    return _nanmedian_frames(per, seen[keep]) if how == "median" else np.nanmean(per, axis=1)
+
+
+def _nanmedian_frames(per: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(per, axis=1)`` of (cells, frames, 3) values, NaN where a frame did not see the
+    cell, every cell seen at least once; by one sort (NaN sorts last) instead of nanmedian's masked
+    arrays."""
+    ordered = np.sort(per, axis=1)
+    seen_n = seen.sum(axis=1)
+    lo = ((seen_n - 1) // 2)[:, None, None]
+    hi = (seen_n // 2)[:, None, None]
+    lo_v = np.take_along_axis(ordered, np.broadcast_to(lo, (len(per), 1, 3)), axis=1)[:, 0]
+    hi_v = np.take_along_axis(ordered, np.broadcast_to(hi, (len(per), 1, 3)), axis=1)[:, 0]
+    return (lo_v + hi_v) / 2.0

@@ -173,3 +173,15 @@ def test_mean_fusion_averages_noise():
     assert np.std(z) == pytest.approx(0.0003 / 2, rel=0.1)  # sigma / sqrt(4)
     with pytest.raises(ValueError, match="fuse"):
         fuse_frames(frames, 0.0015, "max")
+
+
+def test_fusion_median_by_one_sort_equals_nanmedian():
+    from scanner_service.processing import _nanmedian_frames
+
+    rng = np.random.default_rng(8)
+    for frames in (2, 3, 4, 7):
+        per = rng.normal(size=(500, frames, 3))
+        seen = rng.random((500, frames)) < 0.7
+        seen[:, 0] |= ~seen.any(axis=1)  # every cell seen at least once
+        per[~seen] = np.nan
+        np.testing.assert_allclose(_nanmedian_frames(per, seen), np.nanmedian(per, axis=1), rtol=0, atol=1e-15)
