@@ -126,8 +126,10 @@ class VirtualScanner:
         if n.holes and n.hole_radius_mm > 0 and keep.any():
             centres = pts[rng.choice(np.flatnonzero(keep), size=min(n.holes, int(keep.sum())), replace=False)]
             r2 = (n.hole_radius_mm * 1e-3) ** 2
-            for c in centres:  # at most 50 patches, each vectorised over all points
-                keep &= np.einsum("ij,ij->i", pts - c, pts - c) > r2
+            # |p - c|² = |p|² - 2 p·c + |c|²: one product per patch (at most 50) instead of a difference array
+            sq = np.einsum("ij,ij->i", pts, pts)
+            for c in centres:
+                keep &= sq - 2.0 * (pts @ c) + c @ c > r2
         pts = pts[keep]
         dirs = dirs[keep]
         if n.outliers > 0 and len(pts):
