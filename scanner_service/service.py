@@ -41,6 +41,8 @@ RESERVED_CAPTURES = 2  # of those, kept for the optimizer (requester "optimizer"
 RESERVED_FOR = "optimizer"
 MAX_AHEAD_S = 5.0  # a capture "after" a moment further ahead of our clock than this is refused at once
 FUSE_CELL_M = 0.0015  # depth-grid cell for fusing n frames: about one pixel of a scanner at ~1 m
+# point budget of the live cloud (a view); captures, which a job measures, keep [scanner] max_points
+LIVE_MAX_POINTS = 20_000
 
 
 class LatestSlot:
@@ -91,6 +93,11 @@ def cloud_frame(processed, *, seq: int, stamp_ns: int, source: str, fused_from: 
     return msg.CloudFrame(seq=seq, stamp_ns=stamp_ns, frame_id=processed.frame_id, source=source,
                           points=msg.NDArray.from_numpy(processed.points.astype(np.float32)),
                           normals=normals, fused_from=fused_from)
+
+
+def live_budget(max_points: int) -> int:
+    """The live cloud's point budget: ``[scanner] max_points`` (0: no limit), at most LIVE_MAX_POINTS."""
+    return min(max_points, LIVE_MAX_POINTS) if max_points else LIVE_MAX_POINTS
 
 
 def bounded_reply(message):
@@ -285,7 +292,7 @@ class ScannerService:
                 continue
             t0 = time.perf_counter()
             try:
-                processed = process_cloud(frame.points, self.cfg, seed=seq)
+                processed = process_cloud(frame.points, self.cfg, seed=seq, max_points=live_budget(self.cfg.max_points))
                 payload = msg.encode(cloud_frame(processed, seq=seq, stamp_ns=frame.stamp_ns, source=self.cfg.source))
             except Exception as exc:  # one bad frame is reported and skipped
                 self._error("process_failed", f"frame {seq} ({frame.label}): {type(exc).__name__}: {exc}", "warning",

@@ -2,7 +2,7 @@
 
 import threading
 
-from scanner_service.service import LatestSlot, RateMeter
+from scanner_service.service import LIVE_MAX_POINTS, LatestSlot, RateMeter, live_budget
 
 
 def test_a_slow_taker_gets_only_the_newest_and_the_rest_are_counted_as_drops():
@@ -31,3 +31,9 @@ def test_rate_meter_needs_two_ticks():
     assert m.rate_hz() == 0.0
     m.tick()
     assert m.rate_hz() > 0.0
+
+
+def test_the_live_cloud_gets_a_view_budget_and_captures_keep_max_points():
+    assert live_budget(60_000) == LIVE_MAX_POINTS == 20_000
+    assert live_budget(5_000) == 5_000
+    assert live_budget(0) == LIVE_MAX_POINTS  # no limit for captures; the view still has one
