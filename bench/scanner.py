@@ -8,7 +8,16 @@ decoded (with its validation) at the receiver. Baseline: the same array bytes be
 stamp, put with plain Zenoh and viewed with ``np.frombuffer``. Latency: 30 frames at 4 Hz (no queueing),
 send stamp → received and decoded. Rate: 40 frames back to back, frames received per second.
 Processing: ``process_cloud`` with the sim rig's settings on a noisy core-mesh cloud of each size,
-against one Open3D voxel downsampling of the same cloud (a step every pipeline pays) as baseline.
+against one Open3D voxel downsampling of the same cloud (a step every pipeline pays) as baseline, and
+the steps in their earlier order (Open3D's outlier removal on every cropped raw point, then the voxel
+budget, then normals). ``--stages``: per-stage wall and CPU time on a frame of the virtual scanner
+(the sim rig's camera on the core), its ray-cast, and the fusion of 3 frames a capture does.
+
+``--load``: a scanner service with the virtual source (surfaces from tests/scanner/surface_pub.py,
+a router between them), captures of 3 fused frames back to back, then with two spinning processes
+(``python3 -c 'while 1: pass'``, killed afterwards), then again without: capture latency, captures per
+second and the frames per second the scanner acquired. ``--code DIR`` runs the scanner from another
+checkout (e.g. the code before a change) for a same-run comparison.
 """
 
 from __future__ import annotations
@@ -141,8 +150,26 @@ def run_pair(n: int, mode: str, phase: str) -> dict:
     return res
 
 
-def processing_times(n: int, reps: int = 3) -> tuple[float, float]:
-    """(process_cloud ms, baseline voxel downsampling ms), medians, on a noisy core-mesh cloud of n points."""
+def earlier_order(raw: np.ndarray, cfg) -> np.ndarray:
+    """The processing steps in their earlier order: Open3D's outlier removal on every cropped raw point,
+    then the voxel budget, then normals (a same-run reference for the processing figures)."""
+    import open3d as o3d
+
+    from scanner_service.processing import crop_mask, downsample_to_budget, estimate_normals
+    from shared.transforms import transform_points
+
+    ext = cfg.extrinsic_np()
+    pts = transform_points(ext, raw)
+    pts = pts[crop_mask(pts, cfg.crop_min_m, cfg.crop_max_m)]
+    _, kept = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).remove_statistical_outlier(
+        cfg.outlier_neighbors, cfg.outlier_std_ratio)
+    pts, _ = downsample_to_budget(pts[np.asarray(kept)], cfg.voxel_m, cfg.max_points)
+    return estimate_normals(pts, cfg.normals_radius_m, ext[:3, 3])
+
+
+def processing_times(n: int, reps: int = 3) -> tuple[float, float, float]:
+    """(process_cloud ms, baseline voxel downsampling ms, earlier order ms), medians, on a noisy
+    core-mesh cloud of n points."""
     import open3d as o3d
 
     from scanner_service.processing import process_cloud
@@ -154,7 +181,8 @@ def processing_times(n: int, reps: int = 3) -> tuple[float, float]:
     rng = np.random.default_rng(1)
     pts = pts + rng.normal(0, 0.0002, pts.shape)
     raw = transform_points(invert_transform(rig.scanner.extrinsic_np()), pts)
-    ours, base = [], []
+    ours, base, before = [], [], []
+    process_cloud(raw, rig.scanner)  # warm
     for _ in range(reps):
         t = time.perf_counter()
         process_cloud(raw, rig.scanner)
@@ -162,7 +190,139 @@ def processing_times(n: int, reps: int = 3) -> tuple[float, float]:
         t = time.perf_counter()
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw)).voxel_down_sample(rig.scanner.voxel_m)
         base.append(time.perf_counter() - t)
-    return float(np.median(ours)) * 1e3, float(np.median(base)) * 1e3
+        t = time.perf_counter()
+        earlier_order(raw, rig.scanner)
+        before.append(time.perf_counter() - t)
+    return float(np.median(ours)) * 1e3, float(np.median(base)) * 1e3, float(np.median(before)) * 1e3
+
+
+class _Clock:
+    """Wall and CPU (this process, all threads) milliseconds since the last ``lap``."""
+
+    def __init__(self):
+        self.t = (time.perf_counter(), time.process_time())
+
+    def lap(self) -> tuple[float, float]:
+        now = (time.perf_counter(), time.process_time())
+        out = ((now[0] - self.t[0]) * 1e3, (now[1] - self.t[1]) * 1e3)
+        self.t = now
+        return out
+
+
+def stage_times(reps: int = 5) -> dict[str, tuple[float, float]]:
+    """Median (wall ms, CPU ms) per stage on frames of the virtual scanner looking at the core mesh."""
+    import open3d as o3d
+
+    from scanner_service.processing import (crop_mask, downsample_to_budget, estimate_normals, fuse_frames,
+                                            process_cloud, remove_statistical_outliers)
+    from scanner_service.service import FUSE_CELL_M, LIVE_MAX_POINTS
+    from shared.geometry import bodies_dir, load_mesh
+    from shared.transforms import transform_points
+    from simulation.virtual_scanner import VirtualScanner
+
+    cfg = load_rig().scanner
+    mesh = load_mesh(bodies_dir() / "mannequin_base_roi.ply")
+    scanner = VirtualScanner(cfg)
+    scanner.scan_mesh(mesh)  # builds the scene
+    rows: dict[str, list] = {}
+
+    def add(name, value):
+        rows.setdefault(name, []).append(value)
+
+    for i in range(reps):
+        c = _Clock()
+        raw = scanner.scan_mesh(mesh, frame=i)
+        add("virtual scanner frame (ray-cast + noise)", c.lap())
+        frames = [raw, scanner.scan_mesh(mesh, frame=reps + 2 * i), scanner.scan_mesh(mesh, frame=reps + 2 * i + 1)]
+        c.lap()
+        fused = fuse_frames(frames, FUSE_CELL_M, "median")
+        add("fuse 3 frames (a capture)", c.lap())
+        process_cloud(fused, cfg, seed=i)
+        add("process the fused cloud (a capture)", c.lap())
+        o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw)).voxel_down_sample(cfg.voxel_m)
+        add("baseline: voxel downsampling of the raw frame", c.lap())
+        earlier_order(raw, cfg)
+        add("process_cloud, earlier order", c.lap())
+        process_cloud(raw, cfg, seed=i)
+        add("process_cloud", c.lap())
+        process_cloud(raw, cfg, seed=i, max_points=LIVE_MAX_POINTS)
+        add(f"process_cloud, live budget {LIVE_MAX_POINTS:,}", c.lap())
+        pts = transform_points(cfg.extrinsic_np(), raw)
+        pts = pts[crop_mask(pts, cfg.crop_min_m, cfg.crop_max_m)]
+        add("  extrinsic + crop", c.lap())
+        pts, _ = downsample_to_budget(pts, cfg.voxel_m, cfg.max_points, i)
+        add("  voxel budget", c.lap())
+        pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
+        add("  outlier removal", c.lap())
+        estimate_normals(pts, cfg.normals_radius_m, cfg.extrinsic_np()[:3, 3])
+        add("  normals", c.lap())
+        add(f"points: raw {len(raw)}, budgeted {len(pts)}", (0.0, 0.0))
+    return {k: tuple(np.median(np.array(v), axis=0)) for k, v in rows.items()}
+
+
+def _spinners(n: int) -> list[subprocess.Popen]:
+    return [subprocess.Popen(["python3", "-c", "while 1: pass"]) for _ in range(n)]
+
+
+def capture_load(code: Path, captures: int = 8, n_frames: int = 3) -> list[dict]:
+    """Phases idle / two spinners / idle again against one scanner service with the virtual source."""
+    import os
+    import tempfile
+
+    import zenoh
+
+    from scanner_service import client
+    from tests.scanner.helpers import write_rig
+    from tests.support import PYTHON, Proc, free_tcp_port, mannequin
+
+    tmp = Path(tempfile.mkdtemp(prefix="bench-scanner-"))
+    rig_name = "benchscan"
+    rig_path = write_rig(tmp / "rig.toml", rig_name)  # the default scanner: 10 Hz, 320 x 400 px
+    env = dict(os.environ, PYTHONPATH=str(code))
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    procs = [Proc(mannequin("router", "--listen", endpoint), "router", tmp, env=env, cwd=code)]
+    procs[0].wait_for(r"mannequin router: ready", 30)
+    procs.append(Proc([PYTHON, "-m", "tests.scanner.surface_pub", endpoint, "--rig", rig_name], "surface_pub", tmp,
+                      env=env, cwd=code))
+    procs[-1].wait_for("surface-pub ready", 30)
+    procs.append(Proc(mannequin("scanner", "--rig", str(rig_path), "--connect", endpoint), "scanner", tmp,
+                      env=env, cwd=code))
+    procs[-1].wait_for(r"mannequin scanner: ready", 60)
+    keys = Keys(rig_name)
+    session = zenoh.open(_conf(connect=[endpoint]))
+    out = []
+    try:
+        client.capture(session, keys, n_frames=n_frames, timeout_s=30.0, requester="optimizer")  # warm
+        for phase, spin in (("idle", 0), ("two spinners", 2), ("idle again", 0)):
+            spinners = _spinners(spin)
+            try:
+                time.sleep(2.0)  # let the spinners take their share
+                st0, t0 = client.status(session, keys).info, time.monotonic()
+                lat, failed = [], 0
+                for _ in range(captures):
+                    t = time.monotonic()
+                    reply = client.capture(session, keys, n_frames=n_frames, timeout_s=30.0, requester="optimizer")
+                    if reply.ok:
+                        lat.append(time.monotonic() - t)
+                    else:
+                        failed += 1
+                st1, t1 = client.status(session, keys).info, time.monotonic()
+                load = os.getloadavg()[0]
+            finally:
+                for sp in spinners:
+                    sp.kill()
+                    sp.wait()
+            out.append({"phase": phase, "captures": len(lat), "failed": failed,
+                        "p50_s": float(np.median(lat)) if lat else float("nan"),
+                        "max_s": float(np.max(lat)) if lat else float("nan"),
+                        "captures_per_s": len(lat) / (t1 - t0),
+                        "frames_per_s": (st1["frames"] - st0["frames"]) / (t1 - t0), "load": load})
+            print(json.dumps(out[-1]), flush=True)
+    finally:
+        session.close()
+        for p in reversed(procs):
+            p.stop()
+    return out
 
 
 def machine() -> str:
@@ -178,15 +338,35 @@ def main(argv=None) -> int:
     p.add_argument("--recv", nargs=3, metavar=("ENDPOINT", "MODE", "COUNT"), help=argparse.SUPPRESS)
     p.add_argument("--sizes", type=int, nargs="+", default=[50_000, 200_000, 500_000])
     p.add_argument("--out", help="append the results to this Markdown file")
+    p.add_argument("--stages", action="store_true", help="per-stage times on virtual scanner frames, then exit")
+    p.add_argument("--load", action="store_true", help="captures with and without two spinning processes, then exit")
+    p.add_argument("--code", type=Path, default=ROOT, help="--load: the checkout the scanner service runs from")
+    p.add_argument("--transport-only", action="store_true", help="leave out the processing columns")
     args = p.parse_args(argv)
     if args.recv:
         return receiver(args.recv[0], args.recv[1], int(args.recv[2]))
+    if args.stages:
+        print(f"Machine: {machine()}")
+        print("| stage | wall ms | CPU ms |\n| --- | --- | --- |")
+        for name, (wall, cpu) in stage_times().items():
+            print(f"| {name} | {wall:.1f} | {cpu:.1f} |")
+        return 0
+    if args.load:
+        print(f"Machine: {machine()}; scanner code: {args.code}")
+        rows = capture_load(args.code.resolve())
+        print("| phase | load avg | captures ok / failed | latency p50 / max s | captures/s | frames/s acquired |")
+        print("| --- | --- | --- | --- | --- | --- |")
+        for r in rows:
+            print(f"| {r['phase']} | {r['load']:.1f} | {r['captures']} / {r['failed']} | {r['p50_s']:.2f} / "
+                  f"{r['max_s']:.2f} | {r['captures_per_s']:.2f} | {r['frames_per_s']:.1f} |")
+        return 0
     rows = []
     for n in args.sizes:
         r = {m: {ph: run_pair(n, m, ph) for ph in ("latency", "rate")} for m in ("ours", "raw")}
-        proc_ms, base_ms = processing_times(n)
-        rows.append((n, r, proc_ms, base_ms))
-        print(n, json.dumps(r), f"processing {proc_ms:.1f} ms, voxel baseline {base_ms:.1f} ms", flush=True)
+        proc_ms, base_ms, before_ms = (float("nan"),) * 3 if args.transport_only else processing_times(n)
+        rows.append((n, r, proc_ms, base_ms, before_ms))
+        print(n, json.dumps(r), f"processing {proc_ms:.1f} ms, voxel baseline {base_ms:.1f} ms, "
+              f"earlier order {before_ms:.1f} ms", flush=True)
     lines = ["", "## Scanner service (bench/scanner.py)", "",
              f"Command: `{' '.join(['.venv/bin/python', 'bench/scanner.py'] + (argv if argv is not None else sys.argv[1:]))}`  ",
              f"Machine: {machine()}; the 2 cores were shared with other engineers' work during the run, so "
@@ -196,9 +376,9 @@ def main(argv=None) -> int:
              "put raw with plain Zenoh. Latency: 30 frames at 4 Hz; rate: 40 frames back to back (DROP).", "",
              "| points | MB | ours p50 / p99 ms | raw p50 / p99 ms | p50 ratio | encode ms ours / raw "
              "| receive+decode ms ours / raw | ours fps | raw fps | fps ratio | received ours / raw "
-             "| processing ms | voxel baseline ms | processing / baseline |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for n, r, proc_ms, base_ms in rows:
+             "| processing ms | voxel baseline ms | processing / baseline | earlier order / baseline |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for n, r, proc_ms, base_ms, before_ms in rows:
         o, w = r["ours"], r["raw"]
         lines.append(
             f"| {n:,} | {n * 24 / 1e6:.1f} | {o['latency'].get('p50_ms', float('nan')):.1f} / "
@@ -210,7 +390,7 @@ def main(argv=None) -> int:
             f"{o['rate'].get('fps', float('nan')):.1f} | {w['rate'].get('fps', float('nan')):.1f} | "
             f"{o['rate'].get('fps', np.nan) / w['rate'].get('fps', np.nan):.2f} | "
             f"{o['rate']['received']}/{o['rate']['sent']} / {w['rate']['received']}/{w['rate']['sent']} | "
-            f"{proc_ms:.0f} | {base_ms:.0f} | {proc_ms / base_ms:.1f}x |")
+            f"{proc_ms:.0f} | {base_ms:.0f} | {proc_ms / base_ms:.1f}x | {before_ms / base_ms:.1f}x |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
