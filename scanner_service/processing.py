@@ -1,10 +1,8 @@
-"""Cloud processing, pure (Open3D/numpy, no Zenoh): extrinsic → RoI crop → voxel budget → outlier removal → normals.
+"""Cloud processing, pure (Open3D/numpy, no Zenoh): extrinsic → RoI crop → outlier removal → voxel budget → normals.
 
-The neighbour searches (outlier removal, normals) cost several times the voxel step per point, so
-they run on the budgeted cloud, after the voxel step, not on every raw point. Each step is switched by
-``[scanner]`` (``apply_extrinsic``, ``crop``, ``outlier_neighbors = 0``, ``voxel_m = 0`` /
-``max_points = 0``, ``normals_radius_m = 0`` turn a step off). Also here: fusing n raw frames of a
-fixed scanner into one (per-pixel median or mean on a depth grid), for captures.
+Each step is switched by ``[scanner]`` (``apply_extrinsic``, ``crop``, ``outlier_neighbors = 0``,
+``voxel_m = 0`` / ``max_points = 0``, ``normals_radius_m = 0`` turn a step off). Also here: fusing n raw
+frames of a fixed scanner into one (per-pixel median or mean on a depth grid), for captures.
 """
 
 from __future__ import annotations
@@ -21,8 +19,6 @@ from shared.transforms import transform_points
 _BUDGET_TRIES = 6
 # Neighbours per normal fit: 16 fits a plane well and costs half of 30 (the 2 cores are shared).
 NORMALS_MAX_NN = 16
-# Statistical outlier removal: the second pass takes its statistics from the first pass's inliers.
-_OUTLIER_PASSES = 2
 
 
 @dataclass
@@ -55,26 +51,11 @@ def crop_mask(points_m: np.ndarray, lo_m, hi_m, polygon_xy_m=None) -> np.ndarray
 
 
 def remove_statistical_outliers(points_m: np.ndarray, neighbors: int, std_ratio: float) -> np.ndarray:
-    """Indices of the points whose mean distance to their ``neighbors`` nearest is at most the mean +
-    ``std_ratio`` standard deviations of that distance over the inliers of a first pass.
-
-    Open3D's test is one pass over all points, whose mean and standard deviation the outliers inflate:
-    after the voxel step (surface points merge, flying pixels stay single) they are a few percent of
-    the cloud, and outliers 10-18 mm off a plane stayed in. A second pass takes the statistics from the
-    first pass's inliers. (Median and MAD instead cut sparse but real surface, such as a curved flank.)
-    """
-    pts = np.asarray(points_m, dtype=np.float64)
-    if neighbors <= 0 or len(pts) <= neighbors:
-        return np.arange(len(pts))
-    from scipy.spatial import cKDTree
-
-    dist, _ = cKDTree(pts).query(pts, int(neighbors) + 1, workers=-1)  # the first is the point itself
-    mean = dist[:, 1:].mean(axis=1)
-    keep = np.ones(len(pts), dtype=bool)
-    for _ in range(_OUTLIER_PASSES):
-        inliers = mean[keep]
-        keep = mean <= inliers.mean() + float(std_ratio) * inliers.std()
-    return np.flatnonzero(keep)
+    """Indices of points kept by Open3D's statistical outlier removal (mean neighbour distance test)."""
+    if neighbors <= 0 or len(points_m) <= neighbors:
+        return np.arange(len(points_m))
+    _, kept = _o3d_cloud(points_m).remove_statistical_outlier(nb_neighbors=int(neighbors), std_ratio=float(std_ratio))
+    return np.asarray(kept, dtype=np.int64)
 
 
 def downsample_to_budget(points_m: np.ndarray, voxel_m: float, max_points: int,
@@ -134,11 +115,11 @@ def process_cloud(points_scanner_m: np.ndarray, cfg: ScannerConfig, *, seed: int
     if cfg.crop:
         pts = pts[crop_mask(pts, cfg.crop_min_m, cfg.crop_max_m, cfg.crop_polygon_m or None)]
         counts["cropped"] = len(pts)
+    pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
+    counts["inliers"] = len(pts)
     budget = cfg.max_points if max_points is None else int(max_points)
     pts, voxel = downsample_to_budget(pts, cfg.voxel_m, budget, seed)
     counts["downsampled"] = len(pts)
-    pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
-    counts["inliers"] = len(pts)
     normals = None
     if cfg.normals_radius_m > 0 and len(pts) >= 3:
         normals = estimate_normals(pts, cfg.normals_radius_m, viewpoint)

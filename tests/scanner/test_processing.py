@@ -84,50 +84,12 @@ def test_full_pipeline_on_a_noisy_scanned_plane():
     raw = s.scan(*plane_mesh(0.0))
     out = process_cloud(raw, cfg)
     assert out.frame_id == "mannequin"
-    # the neighbour searches run on the budgeted cloud: outlier removal after the voxel step
-    assert out.counts["raw"] == len(raw) > out.counts["cropped"] > out.counts["downsampled"] >= out.counts["inliers"]
+    assert out.counts["raw"] == len(raw) > out.counts["cropped"] > out.counts["inliers"] >= out.counts["downsampled"]
     assert len(out.points) <= 20_000
     lo, hi = np.array(cfg.crop_min_m), np.array(cfg.crop_max_m)
     assert ((out.points >= lo) & (out.points <= hi)).all()
     assert np.abs(out.points[:, 2]).max() < 0.002  # outliers (10-120 mm off) removed
     assert np.median(out.normals[:, 2]) > 0.999  # towards the scanner at +z
-
-
-def _sphere_errors(points, normals, centre, radius):
-    """(median, p99 distance to the sphere in m, share of points > 1 mm off, median and p90 normal angle in deg)."""
-    r = np.linalg.norm(points - centre, axis=1)
-    d = np.abs(r - radius)
-    cos = np.einsum("ij,ij->i", normals, (points - centre) / r[:, None])
-    angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    return np.median(d), np.percentile(d, 99), np.mean(d > 0.001), np.median(angle), np.percentile(angle, 90)
-
-
-@pytest.mark.parametrize("outliers", [0.001, 0.01])
-def test_budget_first_keeps_the_accuracy_of_outlier_removal_on_every_raw_point(outliers):
-    """A scanned sphere (noise, dropouts, holes, flying pixels; fixed seed): processing with the outlier
-    removal after the voxel step is as accurate as the steps as they ran before (Open3D's one-pass
-    statistical outlier removal on every cropped raw point, then the voxel budget, then normals), by
-    distance to the true sphere, the share of points off it and the normals' angle to the radial direction."""
-    import open3d as o3d
-
-    centre, radius = np.array([0.0, 0.06, -0.05]), 0.15
-    sphere = o3d.geometry.TriangleMesh.create_sphere(radius, 120).translate(centre)
-    cfg = noise_free(depth_noise_mm=0.2, dropout=0.02, holes=3, hole_radius_mm=12.0, outliers=outliers)
-    raw = VirtualScanner(cfg).scan(np.asarray(sphere.vertices), np.asarray(sphere.triangles), frame=0)
-    ext = cfg.extrinsic_np()
-    ref = transform_points(ext, raw)
-    ref = ref[crop_mask(ref, cfg.crop_min_m, cfg.crop_max_m)]
-    _, kept = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(ref)).remove_statistical_outlier(
-        cfg.outlier_neighbors, cfg.outlier_std_ratio)
-    ref = ref[np.asarray(kept)]
-    ref, _ = downsample_to_budget(ref, cfg.voxel_m, cfg.max_points)
-    before = _sphere_errors(ref, estimate_normals(ref, cfg.normals_radius_m, ext[:3, 3]), centre, radius)
-    out = process_cloud(raw, cfg)
-    after = _sphere_errors(out.points, out.normals, centre, radius)
-    assert after[0] <= 1.05 * before[0] and after[1] <= 1.1 * before[1]  # 0.07 mm / 0.36 mm before
-    assert after[2] <= before[2] + 0.001 and after[2] < 0.002  # 0 % / 0.05 % of the points > 1 mm off before
-    assert after[3] <= 1.05 * before[3] and after[4] <= 1.1 * before[4]  # 0.76 / 1.73 deg before
-    assert len(out.points) > 0.95 * len(ref)  # the second pass drops ~3 % more, on the sparse flanks
 
 
 def test_a_smaller_budget_for_one_cloud():
