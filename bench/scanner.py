@@ -8,9 +8,8 @@ decoded (with its validation) at the receiver. Baseline: the same array bytes be
 stamp, put with plain Zenoh and viewed with ``np.frombuffer``. Latency: 30 frames at 4 Hz (no queueing),
 send stamp → received and decoded. Rate: 40 frames back to back, frames received per second.
 Processing: ``process_cloud`` with the sim rig's settings on a noisy core-mesh cloud of each size,
-against one Open3D voxel downsampling of the same cloud (a step every pipeline pays) as baseline, and
-the steps in their earlier order (Open3D's outlier removal on every cropped raw point, then the voxel
-budget, then normals). ``--stages``: per-stage wall and CPU time on a frame of the virtual scanner
+against one Open3D voxel downsampling of the same cloud (a step every pipeline pays) as baseline.
+``--stages``: per-stage wall and CPU time on a frame of the virtual scanner
 (the sim rig's camera on the core), its ray-cast, and the fusion of 3 frames a capture does.
 
 ``--load``: a scanner service with the virtual source (surfaces from tests/scanner/surface_pub.py,
@@ -150,26 +149,8 @@ def run_pair(n: int, mode: str, phase: str) -> dict:
     return res
 
 
-def earlier_order(raw: np.ndarray, cfg) -> np.ndarray:
-    """The processing steps in their earlier order: Open3D's outlier removal on every cropped raw point,
-    then the voxel budget, then normals (a same-run reference for the processing figures)."""
-    import open3d as o3d
-
-    from scanner_service.processing import crop_mask, downsample_to_budget, estimate_normals
-    from shared.transforms import transform_points
-
-    ext = cfg.extrinsic_np()
-    pts = transform_points(ext, raw)
-    pts = pts[crop_mask(pts, cfg.crop_min_m, cfg.crop_max_m)]
-    _, kept = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts)).remove_statistical_outlier(
-        cfg.outlier_neighbors, cfg.outlier_std_ratio)
-    pts, _ = downsample_to_budget(pts[np.asarray(kept)], cfg.voxel_m, cfg.max_points)
-    return estimate_normals(pts, cfg.normals_radius_m, ext[:3, 3])
-
-
-def processing_times(n: int, reps: int = 3) -> tuple[float, float, float]:
-    """(process_cloud ms, baseline voxel downsampling ms, earlier order ms), medians, on a noisy
-    core-mesh cloud of n points."""
+def processing_times(n: int, reps: int = 3) -> tuple[float, float]:
+    """(process_cloud ms, baseline voxel downsampling ms), medians, on a noisy core-mesh cloud of n points."""
     import open3d as o3d
 
     from scanner_service.processing import process_cloud
@@ -181,7 +162,7 @@ def processing_times(n: int, reps: int = 3) -> tuple[float, float, float]:
     rng = np.random.default_rng(1)
     pts = pts + rng.normal(0, 0.0002, pts.shape)
     raw = transform_points(invert_transform(rig.scanner.extrinsic_np()), pts)
-    ours, base, before = [], [], []
+    ours, base = [], []
     process_cloud(raw, rig.scanner)  # warm
     for _ in range(reps):
         t = time.perf_counter()
@@ -190,10 +171,7 @@ def processing_times(n: int, reps: int = 3) -> tuple[float, float, float]:
         t = time.perf_counter()
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw)).voxel_down_sample(rig.scanner.voxel_m)
         base.append(time.perf_counter() - t)
-        t = time.perf_counter()
-        earlier_order(raw, rig.scanner)
-        before.append(time.perf_counter() - t)
-    return float(np.median(ours)) * 1e3, float(np.median(base)) * 1e3, float(np.median(before)) * 1e3
+    return float(np.median(ours)) * 1e3, float(np.median(base)) * 1e3
 
 
 class _Clock:
@@ -241,8 +219,6 @@ def stage_times(reps: int = 5) -> dict[str, tuple[float, float]]:
         add("process the fused cloud (a capture)", c.lap())
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw)).voxel_down_sample(cfg.voxel_m)
         add("baseline: voxel downsampling of the raw frame", c.lap())
-        earlier_order(raw, cfg)
-        add("process_cloud, earlier order", c.lap())
         process_cloud(raw, cfg, seed=i)
         add("process_cloud", c.lap())
         process_cloud(raw, cfg, seed=i, max_points=LIVE_MAX_POINTS)
@@ -250,13 +226,14 @@ def stage_times(reps: int = 5) -> dict[str, tuple[float, float]]:
         pts = transform_points(cfg.extrinsic_np(), raw)
         pts = pts[crop_mask(pts, cfg.crop_min_m, cfg.crop_max_m)]
         add("  extrinsic + crop", c.lap())
+        cropped = len(pts)
+        pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
+        add("  outlier removal (every cropped point)", c.lap())
         pts, _ = downsample_to_budget(pts, cfg.voxel_m, cfg.max_points, i)
         add("  voxel budget", c.lap())
-        pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
-        add("  outlier removal", c.lap())
         estimate_normals(pts, cfg.normals_radius_m, cfg.extrinsic_np()[:3, 3])
         add("  normals", c.lap())
-        add(f"points: raw {len(raw)}, budgeted {len(pts)}", (0.0, 0.0))
+        add(f"points: raw {len(raw)}, cropped {cropped}, budgeted {len(pts)}", (0.0, 0.0))
     return {k: tuple(np.median(np.array(v), axis=0)) for k, v in rows.items()}
 
 
@@ -363,10 +340,9 @@ def main(argv=None) -> int:
     rows = []
     for n in args.sizes:
         r = {m: {ph: run_pair(n, m, ph) for ph in ("latency", "rate")} for m in ("ours", "raw")}
-        proc_ms, base_ms, before_ms = (float("nan"),) * 3 if args.transport_only else processing_times(n)
-        rows.append((n, r, proc_ms, base_ms, before_ms))
-        print(n, json.dumps(r), f"processing {proc_ms:.1f} ms, voxel baseline {base_ms:.1f} ms, "
-              f"earlier order {before_ms:.1f} ms", flush=True)
+        proc_ms, base_ms = (float("nan"),) * 2 if args.transport_only else processing_times(n)
+        rows.append((n, r, proc_ms, base_ms))
+        print(n, json.dumps(r), f"processing {proc_ms:.1f} ms, voxel baseline {base_ms:.1f} ms", flush=True)
     lines = ["", "## Scanner service (bench/scanner.py)", "",
              f"Command: `{' '.join(['.venv/bin/python', 'bench/scanner.py'] + (argv if argv is not None else sys.argv[1:]))}`  ",
              f"Machine: {machine()}; the 2 cores were shared with other engineers' work during the run, so "
@@ -376,9 +352,9 @@ def main(argv=None) -> int:
              "put raw with plain Zenoh. Latency: 30 frames at 4 Hz; rate: 40 frames back to back (DROP).", "",
              "| points | MB | ours p50 / p99 ms | raw p50 / p99 ms | p50 ratio | encode ms ours / raw "
              "| receive+decode ms ours / raw | ours fps | raw fps | fps ratio | received ours / raw "
-             "| processing ms | voxel baseline ms | processing / baseline | earlier order / baseline |",
-             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
-    for n, r, proc_ms, base_ms, before_ms in rows:
+             "| processing ms | voxel baseline ms | processing / baseline |",
+             "| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |"]
+    for n, r, proc_ms, base_ms in rows:
         o, w = r["ours"], r["raw"]
         lines.append(
             f"| {n:,} | {n * 24 / 1e6:.1f} | {o['latency'].get('p50_ms', float('nan')):.1f} / "
@@ -390,7 +366,7 @@ def main(argv=None) -> int:
             f"{o['rate'].get('fps', float('nan')):.1f} | {w['rate'].get('fps', float('nan')):.1f} | "
             f"{o['rate'].get('fps', np.nan) / w['rate'].get('fps', np.nan):.2f} | "
             f"{o['rate']['received']}/{o['rate']['sent']} / {w['rate']['received']}/{w['rate']['sent']} | "
-            f"{proc_ms:.0f} | {base_ms:.0f} | {proc_ms / base_ms:.1f}x | {before_ms / base_ms:.1f}x |")
+            f"{proc_ms:.0f} | {base_ms:.0f} | {proc_ms / base_ms:.1f}x |")
     text = "\n".join(lines) + "\n"
     print(text)
     if args.out:
