@@ -93,8 +93,13 @@ def estimate_normals(points_m: np.ndarray, radius_m: float, viewpoint_m) -> np.n
     return np.asarray(c.normals, dtype=np.float64)
 
 
-def process_cloud(points_scanner_m: np.ndarray, cfg: ScannerConfig, *, seed: int = 0) -> Processed:
-    """Run the configured steps, in order, on one raw scanner-frame cloud."""
+def process_cloud(points_scanner_m: np.ndarray, cfg: ScannerConfig, *, seed: int = 0,
+                  max_points: int | None = None) -> Processed:
+    """Run the configured steps, in order, on one raw scanner-frame cloud.
+
+    ``max_points`` (None: ``cfg.max_points``) is the point budget of this cloud: a live view may ask for
+    fewer points than a capture; the voxel grows until the budget holds.
+    """
     pts = np.asarray(points_scanner_m, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"a cloud must have shape (N, 3), got {pts.shape}")
@@ -112,7 +117,8 @@ def process_cloud(points_scanner_m: np.ndarray, cfg: ScannerConfig, *, seed: int
         counts["cropped"] = len(pts)
     pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
     counts["inliers"] = len(pts)
-    pts, voxel = downsample_to_budget(pts, cfg.voxel_m, cfg.max_points, seed)
+    budget = cfg.max_points if max_points is None else int(max_points)
+    pts, voxel = downsample_to_budget(pts, cfg.voxel_m, budget, seed)
     counts["downsampled"] = len(pts)
     normals = None
     if cfg.normals_radius_m > 0 and len(pts) >= 3:
@@ -149,7 +155,10 @@ def fuse_frames(frames_scanner_m: list[np.ndarray], cell_m: float = 0.001, how: 
         return np.empty((0, 3))
     cell_angle = cell_m / float(np.median(pts[:, 2]))
     ij = np.floor(pts[:, :2] / pts[:, 2:3] / cell_angle).astype(np.int64)
-    _, cell = np.unique(ij, axis=0, return_inverse=True)
+    ij -= ij.min(axis=0)
+    # one int64 key per cell, row-major like the (i, j) pairs: np.unique(axis=0) on the pairs sorted
+    # them as void records, 0.5 s of a capture's CPU
+    _, cell = np.unique(ij[:, 0] * (int(ij[:, 1].max()) + 1) + ij[:, 1], return_inverse=True)
     cell = cell.reshape(-1)
     n_cells = int(cell.max()) + 1
     slot = cell * n + which  # one (cell, frame) pair
@@ -161,4 +170,17 @@ def fuse_frames(frames_scanner_m: list[np.ndarray], cell_m: float = 0.001, how: 
     per[~seen] = np.nan
     keep = seen.sum(axis=1) >= max(1, math.ceil(min_share * n))
     per = per[keep]
-    return np.nanmedian(per, axis=1) if how == "median" else np.nanmean(per, axis=1)
+    return _nanmedian_frames(per, seen[keep]) if how == "median" else np.nanmean(per, axis=1)
+
+
+def _nanmedian_frames(per: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(per, axis=1)`` of (cells, frames, 3) values, NaN where a frame did not see the
+    cell, every cell seen at least once; by one sort (NaN sorts last) instead of nanmedian's masked
+    arrays."""
+    ordered = np.sort(per, axis=1)
+    seen_n = seen.sum(axis=1)
+    lo = ((seen_n - 1) // 2)[:, None, None]
+    hi = (seen_n // 2)[:, None, None]
+    lo_v = np.take_along_axis(ordered, np.broadcast_to(lo, (len(per), 1, 3)), axis=1)[:, 0]
+    hi_v = np.take_along_axis(ordered, np.broadcast_to(hi, (len(per), 1, 3)), axis=1)[:, 0]
+    return (lo_v + hi_v) / 2.0

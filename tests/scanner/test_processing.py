@@ -92,6 +92,15 @@ def test_full_pipeline_on_a_noisy_scanned_plane():
     assert np.median(out.normals[:, 2]) > 0.999  # towards the scanner at +z
 
 
+def test_a_smaller_budget_for_one_cloud():
+    rng = np.random.default_rng(6)
+    cfg = ScannerConfig(apply_extrinsic=False, crop=False, max_points=20_000)
+    pts = plane_cloud(60_000, rng, sigma_m=0.0002)
+    full, small = process_cloud(pts, cfg), process_cloud(pts, cfg, max_points=5_000)
+    assert 15_000 < len(full.points) <= 20_000 and 3_000 < len(small.points) <= 5_000
+    assert small.voxel_m > full.voxel_m and len(small.normals) == len(small.points)
+
+
 def test_process_rejects_a_cloud_of_the_wrong_shape():
     with pytest.raises(ValueError, match=r"\(N, 3\)"):
         process_cloud(np.zeros((5, 2)), ScannerConfig())
@@ -126,3 +135,15 @@ def test_mean_fusion_averages_noise():
     assert np.std(z) == pytest.approx(0.0003 / 2, rel=0.1)  # sigma / sqrt(4)
     with pytest.raises(ValueError, match="fuse"):
         fuse_frames(frames, 0.0015, "max")
+
+
+def test_fusion_median_by_one_sort_equals_nanmedian():
+    from scanner_service.processing import _nanmedian_frames
+
+    rng = np.random.default_rng(8)
+    for frames in (2, 3, 4, 7):
+        per = rng.normal(size=(500, frames, 3))
+        seen = rng.random((500, frames)) < 0.7
+        seen[:, 0] |= ~seen.any(axis=1)  # every cell seen at least once
+        per[~seen] = np.nan
+        np.testing.assert_allclose(_nanmedian_frames(per, seen), np.nanmedian(per, axis=1), rtol=0, atol=1e-15)
