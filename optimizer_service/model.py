@@ -88,11 +88,12 @@ class SkinPredictor:
     the rig's configured extrinsic (the belief) and sampled by the optimizer's own ``Sampler``, so a
     prediction and a measurement differ only by the plant's physics and the scanner's noise.
     ``gain``/``offset_kpa`` map a setpoint to the chamber's true pressure (the bridge regulates the
-    measured pressure: true = (a − offset) / gain).
+    measured pressure: true = (a − offset) / gain). ``skin`` replaces the rig's skin model by another
+    object with its ``solve(p)`` and ``core_mesh()`` (a plant of other physics, for its truth).
     """
 
     def __init__(self, rig: RigConfig, *, sampler_roi=None, gain=None, offset_kpa=None,
-                 camera: np.ndarray | None = None, scanner_cfg=None) -> None:
+                 camera: np.ndarray | None = None, scanner_cfg=None, skin=None) -> None:
         import msgspec
 
         from optimizer_service.sampling import Sampler
@@ -100,7 +101,7 @@ class SkinPredictor:
         from simulation.world import skin_model_for
 
         self.rig = rig
-        self.skin = skin_model_for(rig)
+        self.skin = skin_model_for(rig) if skin is None else skin  # skin: other physics with solve / core_mesh
         self.gain = np.ones(rig.k) if gain is None else np.asarray(gain, np.float64)
         self.offset_kpa = np.zeros(rig.k) if offset_kpa is None else np.asarray(offset_kpa, np.float64)
         belief = scanner_cfg or rig.scanner

@@ -158,6 +158,7 @@ class ModelObjective:
         self.solves = 0
         self.compute_s = 0.0
         self.interrupt = interrupt or (lambda: False)
+        self.last_jac: np.ndarray | None = None  # ∂r_model/∂a where the last plan ended (None: not known)
 
     @property
     def k(self) -> int:
@@ -192,15 +193,20 @@ class ModelObjective:
             jac[:, i] = (self.evaluate(ap, xi).r - r0) / h
         return jac
 
-    def plan(self, a0, xi0, iters: int, offset=None, correction=None, anchor=None):
+    def plan(self, a0, xi0, iters: int, offset=None, correction=None, anchor=None, lo=None, hi=None,
+             model_jac=None):
         """Bounded Gauss–Newton on r_model(a, ξ) + offset + correction·(a − anchor), from (a0, ξ0).
 
-        Returns (a, ξ, predicted D at the end, D at the start). With no offset and correction it
-        minimises the model itself (``mannequin reach``, the ``model`` solver's first plan).
+        ``lo``/``hi`` narrow the pressure box (a trust region); ``model_jac`` is a known ∂r_model/∂a at
+        a0 used instead of differences for the first iteration (a reused Jacobian: differences follow
+        only if it finds no descent). Returns (a, ξ, predicted D at the end, D at the start). With no
+        offset and correction it minimises the model itself (``mannequin reach``, the first plan).
         """
         a = np.array(a0, float)
         xi = np.array(xi0, float)
         anchor = a.copy() if anchor is None else np.asarray(anchor, float)
+        box_lo = self.lo if lo is None else np.maximum(np.asarray(lo, float), self.lo)
+        box_hi = self.hi if hi is None else np.minimum(np.asarray(hi, float), self.hi)
 
         def corrected(a_, xi_):
             r = self.evaluate(a_, xi_).r
@@ -212,28 +218,33 @@ class ModelObjective:
 
         r = corrected(a, xi)
         d_start = float(r @ r)
-        jac = None  # ∂r/∂a of the (corrected) model: by differences once, then rank-one (Broyden) updates
+        # ∂r/∂a of the (corrected) model: given or by differences, then rank-one (Broyden) updates
+        jac = None if model_jac is None else np.asarray(model_jac, float) + (0.0 if correction is None else correction)
+        fresh = False
         for _ in range(iters):
-            fresh = jac is None
-            if fresh:
+            if jac is None:
+                fresh = True
                 jac = self.jac_a(a, xi)
                 if correction is not None:
                     jac = jac + correction
-            lo_a, hi_a = self.lo - a, self.hi - a
+            lo_a, hi_a = box_lo - a, box_hi - a
             if self.params.n:
                 ev = self.evaluate(a, xi)
                 full = np.hstack((jac, self.objective.pose_jacobian(ev, self.params.centre_m)))
                 plo, phi = self.params.bounds()
-                lo, hi = np.concatenate((lo_a, plo - xi)), np.concatenate((hi_a, phi - xi))
+                lo_s, hi_s = np.concatenate((lo_a, plo - xi)), np.concatenate((hi_a, phi - xi))
             else:
-                full, lo, hi = jac, lo_a, hi_a
+                full, lo_s, hi_s = jac, lo_a, hi_a
             col = np.sqrt(np.maximum(np.einsum("ij,ij->j", full, full), 1e-12))
-            step, pred = bounded_gn_step(full, r, lo, hi, col, mu=1e-4)
+            step, pred = bounded_gn_step(full, r, lo_s, hi_s, col, mu=1e-4)
             if pred <= 1e-9 * max(float(r @ r), 1e-12):
-                break
+                if fresh:
+                    break
+                jac = None  # a reused Jacobian sees no descent: differences before giving up
+                continue
             t = 1.0
             for _ in range(4):  # backtrack on the nonlinear model
-                a_c = np.minimum(np.maximum(a + t * step[: self.k], self.lo), self.hi)
+                a_c = np.minimum(np.maximum(a + t * step[: self.k], box_lo), box_hi)
                 xi_c = xi + t * step[self.k:] if self.params.n else xi
                 r_c = corrected(a_c, xi_c)
                 if r_c @ r_c < r @ r:
@@ -250,8 +261,11 @@ class ModelObjective:
                 r_same = corrected(a, xi_c)
                 jac = secant_update(jac, da[None], (r_c - r_same)[None], reg=1e-12)
             a, xi, r = a_c, xi_c, r_c
+            fresh = False
             if gain <= 1e-4 * float(r @ r):
                 break
+        # the model's own ∂r/∂a where the plan ended (the correction taken out), for reuse
+        self.last_jac = None if jac is None else jac - (0.0 if correction is None else correction)
         return a, xi, float(r @ r), d_start
 
 
@@ -275,6 +289,7 @@ class ResidualSolver(Solver):
         self.predicted: list[dict] = []  # per actuation after a plan: predicted vs measured gain
         self.model_solves = 0
         self.model_s = 0.0
+        self.stall_from = 0  # index into ``predicted`` of the first step the stall rule counts
 
     # pose ---------------------------------------------------------------------------------------------
     def _setup_pose(self, rec: Record) -> None:
@@ -365,7 +380,7 @@ class ResidualSolver(Solver):
         if pred <= floor:
             return f"predicted gain {pred:.3g} mm² below the noise floor {floor:.3g} mm²"
         n = self.STALL_STEPS
-        if len(self.predicted) >= n:
+        if len(self.predicted) - self.stall_from >= n:
             gained = self.predicted[-n]["base_D_before_mm2"] - ev.D
             if gained <= floor:
                 return (f"the last {n} steps gained {gained:.3g} mm² together, not above the noise floor "
@@ -407,12 +422,6 @@ class ResidualSolver(Solver):
                      "predicted": list(self.predicted)}
         return res
 
-
-class LmSolver(ResidualSolver):
-    """``lm``: k forward probes (walking through the flat pre-tension range), then bounded LM steps."""
-
-    name = "lm"
-
     def _answered(self, base: Record, probe: Record, chamber: int) -> bool:
         """Did the skin over this chamber move measurably? Median over its region (robust to the
         spline's jitter in holes and at the flanks), against response_min_mm per Δ and the scan noise."""
@@ -423,6 +432,48 @@ class LmSolver(ResidualSolver):
         if np.isfinite(self.noise_mm):
             need = max(need, 6.0 * self.noise_mm)
         return float(np.median(disp_mm)) > need
+
+    def _probe(self, chambers=None, climb_worse: bool = True):
+        """J = ∂r/∂a from one forward probe per chamber; a probe the skin does not answer moves the base up
+        (with ``climb_worse`` False only when it is also as good as the base, within the noise floor:
+        from a planned point a probe that made things worse has shown a slope)."""
+        k = self.k
+        if self.jac is None:
+            self.jac = np.zeros((len(self.base_eval.r), k))
+            self._probe_norm = np.zeros(k)
+        h0 = self.options.probe_kpa
+        for i in (range(k) if chambers is None else chambers):
+            while True:
+                base = self.base
+                a = base.a_kpa.copy()
+                h = h0 if a[i] + h0 <= self.hi[i] else -min(h0, a[i] - self.lo[i])
+                if h == 0.0:
+                    break
+                a[i] += h
+                rec = yield from self._measure(self._inside(a), "probe")
+                self._noise(rec.obs)
+                r_b, r_p = self._r(base), self._r(rec)
+                self.jac[:, i] = (r_p - r_b) / h
+                self._probe_norm[i] = max(self._probe_norm[i], float(np.linalg.norm(self.jac[:, i])))
+                xi, ev = self._fit(rec.obs)
+                as_good = climb_worse or ev.D <= self.base_eval.D + noise_floor_mm2(self.base_eval, self.noise_mm)
+                if h > 0 and not self._answered(base, rec, i) and as_good and rec.a_kpa[i] < self.hi[i]:
+                    # flat: the probe is as good as the base; climb there and probe again
+                    self.floor_kpa[i] = rec.a_kpa[i]
+                    self._set_pose(xi, rec, ev)
+                    continue
+                if chambers is not None:  # a re-probe that found a better shape keeps it
+                    if ev.D < self.base_eval.D:
+                        self._set_pose(xi, rec, ev)
+                    else:
+                        self._at_pose(rec, xi, ev)
+                break
+
+
+class LmSolver(ResidualSolver):
+    """``lm``: k forward probes (walking through the flat pre-tension range), then bounded LM steps."""
+
+    name = "lm"
 
     def _run(self):
         yield from self._start()
@@ -457,50 +508,40 @@ class LmSolver(ResidualSolver):
             self._note_prediction(rec, pred, d_before)
             self._secant_from_history()
 
-    def _probe(self, chambers=None):
-        """J = ∂r/∂a from one forward probe per chamber; a probe the skin does not answer moves the base up."""
-        k = self.k
-        if self.jac is None:
-            self.jac = np.zeros((len(self.base_eval.r), k))
-            self._probe_norm = np.zeros(k)
-        h0 = self.options.probe_kpa
-        for i in (range(k) if chambers is None else chambers):
-            while True:
-                base = self.base
-                a = base.a_kpa.copy()
-                h = h0 if a[i] + h0 <= self.hi[i] else -min(h0, a[i] - self.lo[i])
-                if h == 0.0:
-                    break
-                a[i] += h
-                rec = yield from self._measure(self._inside(a), "probe")
-                self._noise(rec.obs)
-                r_b, r_p = self._r(base), self._r(rec)
-                self.jac[:, i] = (r_p - r_b) / h
-                self._probe_norm[i] = max(self._probe_norm[i], float(np.linalg.norm(self.jac[:, i])))
-                if h > 0 and not self._answered(base, rec, i) and rec.a_kpa[i] < self.hi[i]:
-                    # flat: the probe is as good as the base; climb there and probe again
-                    self.floor_kpa[i] = rec.a_kpa[i]
-                    xi, ev = self._fit(rec.obs)
-                    self._set_pose(xi, rec, ev)
-                    continue
-                if chambers is not None:  # a re-probe that found a better shape keeps it
-                    xi, ev = self._fit(rec.obs)
-                    if ev.D < self.base_eval.D:
-                        self._set_pose(xi, rec, ev)
-                    else:
-                        self._at_pose(rec, xi, ev)
-                break
-
 
 class ModelSolver(ResidualSolver):
-    """``model``: plan on the rig's skin model, actuate, re-plan with the measured mismatch folded in.
+    """``model``: plan on the rig's skin model, then bounded Levenberg–Marquardt on the *measured*
+    residual, the model's Jacobian the prior that measured secant pairs correct; it stops only where
+    the rig has shown the slope.
 
-    Output space mapping: the plan minimises ||r_model(a) + c + E (a − a_k)||² where c = r_meas(a_k) −
-    r_model(a_k) is the last measured mismatch and E a secant correction of the model's Jacobian
-    learnt from every (Δa, Δ(r_meas − r_model)) seen. Model solves are counted apart from actuations.
+    1. Plan on the model (no actuation): bounded Gauss–Newton over (a, ξ) from the given start and
+       mid-range; actuate the better plan.
+    2. J = ∂r_model/∂a at the plan (model solves, no actuation). Each step solves the bounded
+       linearised problem on the measured r within the trust region, which the ratio of measured to
+       predicted gain adapts; after each actuation J is corrected by the multi-secant update from the
+       latest measured pairs around the base (Broyden's update for one pair).
+    3. A step predicted to gain less than the noise floor ends the job only if the slope at the base
+       has been measured along every chamber: by a measured pair within ``LOOK_RADIUS_PROBES``
+       probes of the base, or, for a chamber inflated by at least one probe, by the model's
+       prediction of the base being borne out by its scan. Otherwise each chamber not yet seen is
+       probed (walking through a flat range as ``lm`` does) and the job goes on with the measured J.
+       Those actuations are counted (``check_actuations``).
     """
 
     name = "model"
+    # The model is borne out at a measured point when its predicted samples lie within this many
+    # times the measured sample noise of the scanned ones, or within MATCH_MM (root mean square over
+    # the counted samples). MATCH_MM: on a plant that is its model the two still differ by the
+    # prediction's half-resolution scan and the plant's noisy one, 0.35 mm rms on the coarse test rig.
+    MATCH_SIGMAS = 3.0
+    MATCH_MM = 0.5
+    # A measured pair is a look at the slope at the base when it lies within this many probes of it.
+    LOOK_RADIUS_PROBES = 2.0
+    # A chamber counts as seen along the measured pairs when its unit vector lies in their span up to
+    # this share (the norm of what is left after projecting onto the span).
+    SPAN_LEFT = 0.5
+    # The weight of a measured pair in the correction E falls by this factor per actuation since.
+    PAIR_DECAY = 0.7
 
     def __init__(self, *args, predictor=None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -509,12 +550,99 @@ class ModelSolver(ResidualSolver):
                              "that builds one)")
         self.predictor = predictor
         self.model: ModelObjective | None = None
-
-    def _model_r(self, a) -> np.ndarray:
-        return self.model.evaluate(a, self.xi).r
+        self.check_actuations = 0
+        self.match: list[dict] = []  # per base where the stop was considered: the model's mismatch
+        self._probed: list[tuple[int, np.ndarray]] = []  # (chamber, the base it was probed from)
+        self._joint: list[np.ndarray] = []  # bases a joint look was taken from
+        self.planning: list[dict] = []  # per actuation: the model's solves and seconds spent before it
 
     def _sync_counts(self) -> None:
         self.model_solves, self.model_s = self.model.solves, self.model.compute_s
+
+    def _measure(self, a_kpa, kind, before_evaluation=None):
+        self._sync_counts()
+        self.planning.append({"actuation": len(self.history) + 1, "model_solves": self.model_solves,
+                              "model_s": self.model_s})
+        return (yield from super()._measure(a_kpa, kind, before_evaluation))
+
+    def _borne_out(self, base: Record) -> bool:
+        """Does the scan of the base bear out the model's prediction of it (within MATCH_SIGMAS σ)?"""
+        if not np.isfinite(self.noise_mm) or self.noise_mm <= 0:
+            return False
+        c = self._r(base) - self.model.evaluate(base.a_kpa, self.xi).r
+        self._sync_counts()
+        rms = float(np.sqrt(np.mean(np.sum(c.reshape(-1, 6)[:, :3] ** 2, axis=1))))
+        self.match.append({"actuation": base.actuation, "mismatch_rms_mm": rms, "noise_mm": self.noise_mm})
+        return rms <= max(self.MATCH_SIGMAS * self.noise_mm, self.MATCH_MM)
+
+    def _column_answers(self, chamber: int) -> bool:
+        """Does J say the skin over this chamber moves measurably for a probe (as ``_answered`` judges a probe)?"""
+        region = (self.objective.weights[:, chamber] > 0) & self.objective.mask
+        move_mm = np.linalg.norm(self.jac[:, chamber].reshape(-1, 6)[:, :3], axis=1) * self.options.probe_kpa
+        need = self.options.response_min_mm * min(1.0, self.options.probe_kpa / self.options.delta_kpa)
+        if np.isfinite(self.noise_mm):
+            need = max(need, 6.0 * self.noise_mm)
+        return float(np.median(move_mm[region[self.objective.mask]])) > need
+
+    def _unseen(self) -> list[int]:
+        """Chambers to probe before the job may stop: the fewest that, with the measured pairs near the
+        base, span every chamber's direction (see the class)."""
+        base = self.base
+        a_b = np.maximum(base.a_kpa, self.floor_kpa)
+        radius = self.LOOK_RADIUS_PROBES * self.options.probe_kpa
+        near = lambda a: float(np.max(np.abs(np.maximum(a, self.floor_kpa) - a_b))) <= radius  # noqa: E731
+        pairs = []
+        for h in self.history:
+            da = np.maximum(h.a_kpa, self.floor_kpa) - a_b
+            if h is not base and float(np.max(np.abs(da))) > 1e-9 and near(h.a_kpa):
+                pairs.append(da / np.linalg.norm(da))
+        basis = np.zeros((self.k, 0))
+        if pairs:
+            q, sv, _ = np.linalg.svd(np.array(pairs).T, full_matrices=False)
+            basis = q[:, sv > 1e-6 * sv[0]]
+        free = [i for i in range(self.k) if self.hi[i] > self.lo[i]
+                and not any(c == i and near(a) for c, a in self._probed)]
+        # a slope the pairs show as flat is the pre-tension's plateau, not a reason to stop: probe it
+        # (the probe walks through the flat range)
+        flat = [i for i in free if not self._column_answers(i)]
+        inflated = [i for i in free if base.a_kpa[i] - self.lo[i] >= self.options.probe_kpa and i not in flat]
+        if inflated and len(basis.T) < self.k and self._borne_out(base):
+            free = [i for i in free if i not in inflated]
+        unseen = list(flat)
+        for i in unseen:
+            basis = np.column_stack((basis, np.eye(self.k)[i]))
+        while free:
+            left = {i: float(np.linalg.norm(np.eye(self.k)[i] - basis @ (basis.T @ np.eye(self.k)[i])))
+                    for i in free if i not in unseen}
+            if not left or max(left.values()) <= self.SPAN_LEFT:
+                break
+            i = max(left, key=left.get)
+            unseen.append(i)
+            e = np.eye(self.k)[i] - basis @ (basis.T @ np.eye(self.k)[i])
+            basis = np.column_stack((basis, e / np.linalg.norm(e)))
+        return sorted(unseen)
+
+    def _joint_tried(self, base: Record) -> bool:
+        radius = self.LOOK_RADIUS_PROBES * self.options.probe_kpa
+        return any(float(np.max(np.abs(a - base.a_kpa))) <= radius for a in self._joint)
+
+    def _joint_look(self, chambers: list[int]):
+        """Generator: one probe of ``chambers`` together where the model is borne out at the base; if
+        the model also predicts that scan, each of them has had its measured look (else they are
+        probed one by one next)."""
+        base = self.base
+        self._joint.append(base.a_kpa.copy())
+        a = base.a_kpa.copy()
+        a[chambers] += self.options.probe_kpa
+        rec = yield from self._measure(self._inside(a), "look")
+        self._noise(rec.obs)
+        xi, ev = self._fit(rec.obs)
+        if ev.D < self.base_eval.D:
+            self._set_pose(xi, rec, ev)
+        else:
+            self._at_pose(rec, xi, ev)
+        if self._borne_out(rec):
+            self._probed.extend((i, base.a_kpa.copy()) for i in chambers)
 
     def _run(self):
         opts = self.options
@@ -527,12 +655,13 @@ class ModelSolver(ResidualSolver):
         self.model = ModelObjective(self.predictor, self.objective, self.params, self.lo, self.hi,
                                     opts.model_step_kpa, interrupt=lambda: self.interrupt())
         # Multi-start on the model (no actuation): the given start and mid-range.
-        best = None
+        best, best_jac = None, None
         for start in (self.a0, 0.5 * (self.lo + self.hi)):
             cand = self.model.plan(start, np.zeros(6), opts.plan_iters)
             if best is None or cand[2] < best[2]:
-                best = cand
+                best, best_jac = cand, self.model.last_jac
         a_plan, xi_plan, _, _ = best
+        plan_jac = best_jac
         self._sync_counts()
         self.xi = xi_plan
         self.pose.pose = self.params.matrix(self.xi)
@@ -541,39 +670,74 @@ class ModelSolver(ResidualSolver):
         xi, ev = self._fit(rec.obs, self.xi)
         self._set_pose(xi, rec, ev)
         self.steps = 1
+        # the model's slope at the base: the plan's own (Broyden-updated) Jacobian where it ended (its
+        # pressure part hardly depends on the small change of pose the scan's fit makes)
+        same = plan_jac is not None and np.allclose(self.base.a_kpa, a_plan)
+        m_base, m_jac = self.base, plan_jac if same else self.model.jac_a(self.base.a_kpa, self.xi)
+        self._probe_norm = np.zeros(self.k)
         while True:
             base = self.base
+            if base is not m_base:  # the model's Jacobian carried to the new base by its own secant
+                m_jac = secant_update(m_jac, (base.a_kpa - m_base.a_kpa)[None],
+                                      (self._model_r(base.a_kpa) - self._model_r(m_base.a_kpa))[None], reg=1e-12)
+                m_base = base
             r_meas = self._r(base)
             offset = r_meas - self._model_r(base.a_kpa)
-            # E: secant correction of the model's Jacobian from the measured-minus-model changes
-            e = np.zeros((len(r_meas), self.k))
-            pairs_a, pairs_r, w = [], [], []
-            for i, h in enumerate(self.history):
-                da = h.a_kpa - base.a_kpa
-                if h is base or float(np.max(np.abs(da))) < 1e-9:
-                    continue
-                pairs_a.append(da)
-                pairs_r.append((self._r(h) - self._model_r(h.a_kpa)) - offset)
-                w.append(0.7 ** (len(self.history) - 1 - i))
-            if pairs_a:
-                e = secant_update(e, np.array(pairs_a), np.array(pairs_r), np.array(w), reg=1e-3)
+            corr = self._correction(base, offset)
+            self.jac = m_jac + corr  # the measured slope: the model's, corrected by every measured pair
+            lo_t = np.maximum(self.floor_kpa, base.a_kpa - self.trust_kpa)
+            hi_t = base.a_kpa + self.trust_kpa
             a_new, _, d_pred, _ = self.model.plan(base.a_kpa, self.xi, opts.replan_iters, offset=offset,
-                                                  correction=e, anchor=base.a_kpa)
+                                                  correction=corr, anchor=base.a_kpa, lo=lo_t, hi=hi_t,
+                                                  model_jac=m_jac)
             self._sync_counts()
             pred = self.base_eval.D - d_pred
             da = a_new - base.a_kpa
-            # a trust region on the plan: a step the last actuation did not bear out is shortened
-            size = float(np.max(np.abs(da)))
-            if size > self.trust_kpa:
-                da *= self.trust_kpa / size
-                pred *= self.trust_kpa / size  # a shorter step is expected to gain less (linear share)
             why = self._should_stop(pred, self.base_eval, da)
             if why:
-                self.reason = why
-                return
+                unseen = self._unseen()
+                if not unseen:
+                    self.reason = why
+                    return
+                n = len(self.history)
+                at_rest = [i for i in unseen if base.a_kpa[i] - self.lo[i] < self.options.probe_kpa
+                           and base.a_kpa[i] + self.options.probe_kpa <= self.hi[i]]
+                if len(at_rest) > 1 and not self._joint_tried(base) and self._borne_out(base):
+                    yield from self._joint_look(at_rest)
+                else:
+                    self._probed.extend((i, base.a_kpa.copy()) for i in unseen)
+                    yield from self._probe(unseen, climb_worse=False)
+                self.check_actuations += len(self.history) - n
+                self.stall_from = len(self.predicted)  # steps on the measured slope count afresh
+                continue
             self.steps += 1
             d_before = self.base_eval.D
             rec = yield from self._measure(self._inside(base.a_kpa + da), "replan")
             self._noise(rec.obs)
             self._take(rec, pred)
             self._note_prediction(rec, pred, d_before)
+
+    def _model_r(self, a) -> np.ndarray:
+        return self.model.evaluate(a, self.xi).r
+
+    def _correction(self, base: Record, offset: np.ndarray) -> np.ndarray:
+        """E: the secant correction of the model's Jacobian from the measured-minus-model changes of
+        every measured point against the base (recent ones weigh more)."""
+        e = np.zeros((len(offset), self.k))
+        pairs_a, pairs_r, w = [], [], []
+        for i, h in enumerate(self.history):
+            da = h.a_kpa - base.a_kpa
+            if h is base or float(np.max(np.abs(da))) < 1e-9:
+                continue
+            pairs_a.append(da)
+            pairs_r.append((self._r(h) - self._model_r(h.a_kpa)) - offset)
+            w.append(self.PAIR_DECAY ** (len(self.history) - 1 - i))
+        if pairs_a:
+            e = secant_update(e, np.array(pairs_a), np.array(pairs_r), np.array(w), reg=1e-3)
+        return e
+
+    def result(self):
+        res = super().result()
+        res.extra.update({"check_actuations": self.check_actuations, "model_match": list(self.match),
+                          "planning": list(self.planning)})
+        return res

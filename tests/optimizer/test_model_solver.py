@@ -1,0 +1,115 @@
+"""The ``model`` solver on plants whose structure its model does not have (tests/optimizer/structural.py):
+it may plan on its model but stops only where the rig has shown the slope; its trust region follows
+measured against predicted gain; it stays an exact ask/tell step machine.
+
+Coarse rigs as in test_residual.py (400 skin nodes, a 160 × 200 px scanner): an actuation takes ~0.1 s,
+a model solve about as long.
+"""
+
+from __future__ import annotations
+
+import msgspec
+import numpy as np
+import pytest
+
+from optimizer_service.driver import drive
+from optimizer_service.model import SkinPredictor
+from optimizer_service.plant import Measurement, Plant
+from optimizer_service.solvers import replay, setup_solver
+from shared.config import load_rig
+from shared.geometry import Mesh
+from tests.optimizer.structural import StructuralPlant, Warp, structural_truth
+
+# Skin and core under the chest 12 mm lower than the model's: the target (this plant at A_SAG) lies below
+# the model's rest shape, so the plan on the model is 0 kPa in every chamber, where the model's slope
+# is flat (pre-tension), while the plant needs 3 kPa in the chest.
+SAG = Warp(sag_mm=12.0, sag_centre_uv=(0.5, 0.77))
+A_SAG = np.array([3.0, 0.0, 0.0, 0.0])
+MAX_ACTUATIONS = 14
+
+
+def _coarse(rig, nodes):
+    virtual = msgspec.structs.replace(rig.scanner.virtual, width_px=160, height_px=200)
+    return msgspec.structs.replace(rig, scanner=msgspec.structs.replace(rig.scanner, virtual=virtual),
+                                   simulation=msgspec.structs.replace(rig.simulation, nodes=nodes))
+
+
+@pytest.fixture(scope="module")
+def sag_run():
+    rig = _coarse(load_rig(), 400)
+    truth = structural_truth(rig, SAG)
+    state = truth.skin.solve(A_SAG)
+    target = Mesh(state.nodes_m.copy(), state.triangles.astype(np.int32), "sagged")
+    solver, sampler = setup_solver(rig, target, solver="model", predictor=SkinPredictor(rig), pose_mode="fixed",
+                                   max_actuations=MAX_ACTUATIONS)
+    res = drive(solver, StructuralPlant(rig, warp=SAG, seed=3), sampler).result
+    p = truth.predict(res.a_opt_kpa)
+    return rig, target, res, solver.objective.evaluate(p.points_m, p.normals, solver.pose.pose)
+
+
+def test_a_plan_at_rest_is_checked_on_the_rig_and_the_solver_moves_on(sag_run):
+    """The model's plan is 0 kPa and its predicted gain there nothing; the plant needs 3 kPa in the chest.
+    Before: it stopped on the plan's word after one actuation ("predicted gain ... below the noise
+    floor"), 2.0 mm from the target on the plant's truth (the best reachable: 0.21 mm)."""
+    rig, _, res, truth_ev = sag_run
+    assert np.all(res.history[0].a_kpa == 0.0), res.history[0].a_kpa  # the plan
+    assert abs(res.a_opt_kpa[0] - A_SAG[0]) < 0.3, (res.a_opt_kpa, res.reason)
+    # the target is this plant's own shape: what is left is the sampling's
+    assert truth_ev.mean_err_mm < 0.3, (truth_ev.mean_err_mm, res.reason)
+    assert "noise floor" in res.reason and res.actuations < MAX_ACTUATIONS, (res.actuations, res.reason)
+    # every chamber had a measured look before the stop, and those looks are reported
+    assert res.extra["check_actuations"] >= 1
+    assert {h.kind for h in res.history} >= {"plan", "probe"}
+
+
+class StuckPlant(Plant):
+    """A rig whose skin does not move: every actuation scans the same (coarse sim) rest shape."""
+
+    def __init__(self, rig, seed: int = 0) -> None:
+        from optimizer_service.sim_plant import SimPlant
+
+        super().__init__(rig)
+        self.inner = SimPlant(rig, seed=seed)
+
+    def _actuate(self, a_kpa: np.ndarray) -> Measurement:
+        m = self.inner.actuate(np.zeros_like(a_kpa))
+        return Measurement(m.points_m, m.normals, a_kpa.copy(), a_kpa.copy())
+
+
+def test_the_trust_region_shrinks_when_the_rig_gains_far_less_than_predicted():
+    """On a stuck rig every step the model predicts is borne out by nothing: each next step of the
+    plan is at most half the one before, and the job ends without using the budget."""
+    rig = _coarse(load_rig(), 400)
+    own = SkinPredictor(rig)
+    state = own.skin.solve(np.array([5.0, 5.0, 5.0, 5.0]))
+    target = Mesh(state.nodes_m.copy(), state.triangles.astype(np.int32), "inflated")
+    solver, sampler = setup_solver(rig, target, solver="model", predictor=own, pose_mode="fixed", max_actuations=12)
+    res = drive(solver, StuckPlant(rig, seed=2), sampler).result
+    steps = [h for h in res.history if h.kind == "replan"]
+    assert len(steps) >= 2
+    pred = {p["actuation"]: p for p in res.extra["predicted"]}
+    prev = res.history[0].a_kpa
+    sizes = []
+    for h in res.history[1:]:
+        if h.kind == "replan":
+            sizes.append(float(np.max(np.abs(h.a_kpa - prev))))
+            assert pred[h.actuation]["measured_gain_mm2"] < 0.25 * pred[h.actuation]["predicted_gain_mm2"]
+    for a, b in zip(sizes, sizes[1:]):
+        assert b <= 0.5 * a + 1e-9, sizes
+    assert res.actuations < 12 and res.reason, res.reason
+
+
+def test_replay_rebuilds_the_checks_exactly(sag_run):
+    """Probes and re-plans after a replayed part of the log are the ones the live run asked for."""
+    rig, target, res, _ = sag_run
+    log = [(h.a_kpa, h.obs) for h in res.history]
+    cut = [h.kind for h in res.history].index("probe")  # the checks come after the cut
+    again, _ = setup_solver(rig, target, solver="model", predictor=SkinPredictor(rig), pose_mode="fixed",
+                            max_actuations=MAX_ACTUATIONS)
+    assert replay(again, log[:cut]) == cut
+    for a, obs in log[cut:]:
+        np.testing.assert_allclose(again.ask().a_kpa, a, atol=1e-9)
+        again.tell(obs)
+    assert again.ask() is None
+    np.testing.assert_allclose(again.result().a_opt_kpa, res.a_opt_kpa)
+    assert again.result().extra["check_actuations"] == res.extra["check_actuations"]
