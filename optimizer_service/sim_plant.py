@@ -32,7 +32,7 @@ class SimPlant(Plant):
         from scanner_service.processing import process_cloud
         from shared.config import load_rig
         from simulation.virtual_scanner import VirtualScanner
-        from simulation.world import skin_model_for
+        from simulation.world import chamber_history_for, skin_model_for
 
         if isinstance(plant_rig, (str, bytes)) or hasattr(plant_rig, "__fspath__"):
             plant_rig = load_rig(plant_rig)
@@ -52,6 +52,7 @@ class SimPlant(Plant):
         self.gain, self.offset_kpa = sensor_map(rig, physics)
         self.seed = rig.simulation.seed if seed is None else int(seed)
         self.skin = skin_model_for(physics)
+        self.history = chamber_history_for(physics)  # the plant's hysteresis and drift, if it has any
         self.scanner = VirtualScanner(camera_cfg, seed=self.seed)
         self._scanner_cfg = scanner_cfg
         self._process = process_cloud
@@ -70,6 +71,8 @@ class SimPlant(Plant):
         from simulation.skin import SkinSolveError
 
         true_kpa = (a_kpa - self.offset_kpa) / self.gain  # the bridge regulates the measured pressure to a
+        if self.history is not None:
+            true_kpa = self.history.apply(true_kpa)
         try:
             v, t = self.skin_mesh(true_kpa)
         except SkinSolveError as exc:

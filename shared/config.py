@@ -20,7 +20,7 @@ import numpy as np
 
 from .errors import ConfigError
 from .keys import check_rig_name
-from .registry import DEFAULT_SOLVER, DEVICES, SOLVERS
+from .registry import DEFAULT_PHYSICS, DEFAULT_SOLVER, DEVICES, PHYSICS, PHYSICS_INFO, SOLVERS
 
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 RIGS_DIR = PROJECT_ROOT / "deploy" / "rigs"
@@ -336,6 +336,17 @@ class SimulationConfig(Section):
     resolve_threshold_kpa: Annotated[float, _m("re-solve the skin when a true pressure moved more than this",
                                                gt=0.0)] = 0.05
     seed: Annotated[int, _m("random seed of the simulation", ge=0)] = 0
+    physics: Annotated[Literal[PHYSICS], _m("the skin's physics: " + "; ".join(
+        f"{k}: {v}" for k, v in PHYSICS_INFO.items()))] = DEFAULT_PHYSICS
+    variant_seed: Annotated[int, _m("structural variant of a test plant (physics = \"cablenet\"): 0 is the "
+                                    "nominal net, any other seed draws bonding, seams, footprints, stacking, "
+                                    "pre-tension, fibre law, thickness, valve curves, wiring, hysteresis and "
+                                    "drift (simulation/cablenet/variant.py)", ge=0, le=2**31 - 1)] = 0
+
+    def __post_init__(self) -> None:
+        if self.variant_seed and self.physics != "cablenet":
+            raise ValueError(f"`variant_seed` = {self.variant_seed} needs physics = \"cablenet\" "
+                             f"(physics is {self.physics!r})")
 
 
 class EmulatorConfig(Section):

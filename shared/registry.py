@@ -26,3 +26,12 @@ DEVICE_INFO: dict[str, str] = {
     "openpneu": "the OpenPneu board: ASCII command lines, the PID on the board, watchdog and polling on the host",
 }
 DEVICES: tuple[str, ...] = tuple(DEVICE_INFO)
+
+# the skin's physics in the virtual rig ([simulation] physics); simulation.world.skin_model_for maps them
+PHYSICS_INFO: dict[str, str] = {
+    "ogden": "the rig's own skin model: a one-term Ogden membrane on the remeshed patch (simulation/skin)",
+    "cablenet": "an independent test plant: a pre-tensioned cable net on a grid over the core, lifting along "
+                "the normals, seeded structural variants (simulation/cablenet)",
+}
+PHYSICS: tuple[str, ...] = tuple(PHYSICS_INFO)
+DEFAULT_PHYSICS = "ogden"

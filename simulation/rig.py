@@ -18,7 +18,7 @@ import numpy as np
 from shared.config import RigConfig
 
 from .skin import SkinSolveError
-from .world import settling_for, skin_model_for
+from .world import chamber_history_for, settling_for, skin_model_for
 
 _WORKER_MODEL = None
 
@@ -62,6 +62,7 @@ class VirtualWorld:
     def __init__(self, rig: RigConfig, *, background: bool = False):
         self.rig = rig
         self.model = skin_model_for(rig)
+        self.history = chamber_history_for(rig)  # the plant's hysteresis and drift, applied per re-solve
         self._pool: ProcessPoolExecutor | None = None
         self._pending: tuple[Future, np.ndarray, float] | None = None
         self._stale_since_s: float | None = None  # pressures left the solved-for ones (beyond the threshold)
@@ -84,7 +85,7 @@ class VirtualWorld:
             self._update_background(p, t_s)
         elif np.max(np.abs(p - self._solved_for)) > self.threshold_kpa:
             try:
-                state = self.model.solve(p, warm=True)
+                state = self.model.solve(self._loaded(p), warm=True)
             except SkinSolveError as exc:  # keep the last equilibrium; the next change tries again
                 self.failed_solves += 1
                 self.last_error = str(exc)
@@ -120,7 +121,11 @@ class VirtualWorld:
         if self._pending is None and np.max(np.abs(p - self._solved_for)) > self.threshold_kpa:
             if self._stale_since_s is None:
                 self._stale_since_s = t_s
-            self._pending = (self._pool.submit(_worker_solve, p), p, t_s)
+            self._pending = (self._pool.submit(_worker_solve, self._loaded(p)), p, t_s)
+
+    def _loaded(self, p: np.ndarray) -> np.ndarray:
+        """The pressures the chambers act with at this re-solve (the true ones through the plant's history)."""
+        return p if self.history is None else self.history.apply(p)
 
     def close(self) -> None:
         """Stop the worker process, if any."""

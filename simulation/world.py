@@ -1,21 +1,28 @@
 """The virtual rig's physics built from a rig config: mannequin patch, skin model, settling lag.
 
 One place maps ``[simulation]``, ``[roi]`` and the chambers of a :class:`RigConfig` onto the skin
-model's own parameter types, so the rig process (``mannequin sim``) and the optimizer's in-process
-``SimPlant`` run exactly the same physics.
+model's own parameter types, so the rig process (``mannequin sim``), the optimizer's in-process
+``SimPlant`` and a plant's truth (``SkinPredictor.for_plant``) run exactly the same physics.
+``[simulation] physics`` picks it: ``ogden`` (``simulation.skin``, the rig's own model) or ``cablenet``
+(``simulation.cablenet``, the independent test plant, its structure drawn from ``variant_seed``).
 """
 
 from __future__ import annotations
 
 from functools import lru_cache
+from typing import TYPE_CHECKING
 
 import msgspec
+import numpy as np
 
 from shared.config import RigConfig
 
 from .mannequin import ChamberSpec, Mannequin, PatchSpec, UVDomain, build_mannequin
 from .settling import Settling
 from .skin import SkinModel, SkinParams
+
+if TYPE_CHECKING:
+    from .cablenet import CableNetSkin, ChamberHistory
 
 
 def skin_params(rig: RigConfig) -> SkinParams:
@@ -56,12 +63,59 @@ def mannequin_for(rig: RigConfig) -> Mannequin:
     return _mannequin_cached(rig_json)
 
 
-def skin_model_for(rig: RigConfig) -> SkinModel:
-    """A fresh skin model of this rig (its own warm-start state)."""
+@lru_cache(maxsize=4)
+def _grid_cached(rig_json: bytes):
+    from .cablenet import build_grid, read_core
+
+    rig = msgspec.json.decode(rig_json, type=RigConfig)
+    s = rig.simulation
+    core_v, core_t = read_core(rig.path("simulation.core_full_mesh"))
+    return build_grid(core_v, core_t, x_range_m=tuple(rig.roi.x_range_m), y_range_m=tuple(rig.roi.y_range_m),
+                      n_nodes=s.nodes, y_margin_m=s.free_margin_m + s.bond_band_m,
+                      lateral_margin_m=s.lateral_margin_m, min_normal_z=s.min_normal_z)
+
+
+def _grid_key(rig: RigConfig) -> bytes:
+    """What the cable net's grid depends on (so variants of one rig share it)."""
+    s = rig.simulation
+    key = msgspec.structs.replace(rig, chambers=rig.chambers[:1], calibration=None,
+                                  simulation=msgspec.structs.replace(s, variant_seed=0, seed=0))
+    return msgspec.json.encode(key)
+
+
+def cable_net_for(rig: RigConfig) -> "CableNetSkin":
+    """A fresh cable-net plant of this rig and its ``variant_seed``."""
+    from .cablenet import CableNetSkin, build_fields, draw_variant
+
+    s = rig.simulation
+    grid = _grid_cached(_grid_key(rig))
+    dom = uv_domain(rig)
+    polygons = [dom.to_xy(np.asarray(c.footprint_uv, np.float64)) for c in rig.chambers]
+    variant = draw_variant(s.variant_seed, rig.k)
+    return CableNetSkin(grid, build_fields(grid, variant, polygons), variant,
+                        contact_kpa_per_mm=s.contact_stiffness_kpa_per_mm, newton_max_iter=s.newton_max_iter,
+                        residual_rtol=s.residual_rtol)
+
+
+def skin_model_for(rig: RigConfig) -> "SkinModel | CableNetSkin":
+    """A fresh skin model of this rig's physics (its own warm-start state)."""
+    if rig.simulation.physics == "cablenet":
+        return cable_net_for(rig)
     return SkinModel(mannequin_for(rig), skin_params(rig))
 
 
-def settling_for(rig: RigConfig, model: SkinModel) -> Settling:
+def chamber_history_for(rig: RigConfig) -> "ChamberHistory | None":
+    """The pressure hysteresis and drift of this rig's plant, applied where the rig loads it (the sim process,
+    ``SimPlant``), not in a truth; None when it has none."""
+    if rig.simulation.physics != "cablenet":
+        return None
+    from .cablenet import ChamberHistory, draw_variant
+
+    history = ChamberHistory.of(draw_variant(rig.simulation.variant_seed, rig.k), rig.k)
+    return history if history.active else None
+
+
+def settling_for(rig: RigConfig, model) -> Settling:
     s = rig.simulation
     return Settling(model.rest_nodes_m, tau_s=s.settle_tau_s, time_scale=s.time_scale,
                     hysteresis_m=s.hysteresis_mm / 1000.0)
