@@ -80,7 +80,7 @@ def variant_rig_text(seed: int, base_path: Path = DEFAULT_RIG) -> str:
             s = plant.chambers[c].sensor
             g, o = (v.sensor_gain[c], v.sensor_offset_kpa[c]) if v.sensor_gain else (1.0, 0.0)
             out.append(f"[chambers.sensor]          # gain {g:.3f} and offset {o:+.2f} kPa against the model rig\n"
-                       f"offset_counts = {s.offset_counts:.4f}\nkpa_per_count = {s.kpa_per_count:.10f}\n\n")
+                       f"offset_counts = {s.offset_counts:.6f}\nkpa_per_count = {s.kpa_per_count:.14f}\n\n")
             c += 1
     body = "".join(out)
     body = re.sub(r'(?m)^description = .*$', f'description = "test plant: cable-net variant {seed}"', body, count=1)
