@@ -11,6 +11,16 @@ be compared with the best reachable actuation by actuation. One JSON row per cas
     .venv/bin/python bench/solvers.py make-reach                      # data/bodies/reach_* (once)
     .venv/bin/python bench/solvers.py run --plants sim-mismatch --bodies dev_01,reach_m1 --solvers model,lm --out /tmp/b
     .venv/bin/python bench/solvers.py table /tmp/b
+
+The plant family (issue 24): ``--variants 1-20`` adds the cable-net test plants
+(``simulation.cablenet``, ``variant_rig(model rig, seed)``: another physics, seeded structure) and
+``--plants sim`` the plain model-as-plant; each variant also gets ``--reach-targets`` reachable targets
+made on its own truth at known setpoints (``reach_t1``…, written to OUT/targets). ``--jobs SECONDS``
+stops starting new cases after that much wall time; a run resumes where it stopped (one file per case):
+
+    .venv/bin/python bench/solvers.py run --plants sim --variants 1-20 --bodies dev_01,dev_02,dev_03 \
+        --reach-targets 2 --solvers model,lm,dfols,hybrid --jobs 3600 --out /tmp/family
+    .venv/bin/python bench/solvers.py table /tmp/family
     .venv/bin/python bench/solvers.py weight --bodies dev_01,dev_03,reach_m1 --out /tmp/w   # the ϖ ablation
     .venv/bin/python bench/solvers.py weight-table /tmp/w
 
@@ -42,6 +52,7 @@ from optimizer_service.sim_plant import SimPlant  # noqa: E402
 from optimizer_service.solvers import observe, setup_solver  # noqa: E402
 from shared.config import load_rig  # noqa: E402
 from shared.geometry import Mesh, bodies_dir, load_mesh, save_mesh  # noqa: E402
+from simulation.cablenet.rigs import variant_rig  # noqa: E402
 
 HARDWARE_S_PER_ACTUATION = 12.5
 # On a reachable target the best reachable is a few hundredths of a millimetre (the plant's mesh against
@@ -151,7 +162,7 @@ class TimedPlant:
 
 
 def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str, mesh: Mesh, best: dict,
-              seed: int, pose_mode=None) -> dict:
+              seed: int, pose_mode=None, setpoint_kpa=None) -> dict:
     plant = TimedPlant(SimPlant(model_rig, plant_rig=plant_rig, seed=seed))
     budget = BUDGET.get(solver_name, 60)
     t0 = time.perf_counter()
@@ -187,9 +198,10 @@ def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str
            "hardware_s": len(plant.trials) * HARDWARE_S_PER_ACTUATION + (wall - plant.plant_s),
            "trials_inside_limits": bool(np.all(trials >= model_rig.min_kpa() - 1e-12)
                                         and np.all(trials <= model_rig.max_kpa() + 1e-12))}
-    reach = reach_manifest().get("bodies", {}).get(body)
-    if reach is not None:
-        row["a_err_kpa"] = float(np.max(np.abs(np.array(a_opt) - reach["setpoint_kpa"])))
+    if setpoint_kpa is None:
+        setpoint_kpa = reach_manifest().get("bodies", {}).get(body, {}).get("setpoint_kpa")
+    if setpoint_kpa is not None:
+        row["a_err_kpa"] = float(np.max(np.abs(np.array(a_opt) - setpoint_kpa)))
     if measured.get("extra"):
         row["model_solves"] = measured["extra"].get("model_solves", 0)
         row["noise_mm"] = measured["extra"].get("noise_mm")
@@ -239,24 +251,74 @@ def _dfo(name, solver, sampler, plant, rig, budget):
     return {"mean": ev.mean_err_mm, "max": ev.max_err_mm, "a": best["a"]}, state, reason, solver.pose.mode
 
 
+def parse_seeds(text: str) -> list[int]:
+    """"1-5,9" → [1, 2, 3, 4, 5, 9]."""
+    out = []
+    for part in filter(None, text.split(",")):
+        lo, _, hi = part.partition("-")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return out
+
+
+def variant_targets(model_rig, plant_rig, plant_name: str, n: int, out: Path) -> dict[str, tuple[Mesh, list]]:
+    """Reachable targets of a variant: its own truth's skin at the first ``n`` REACH_SETPOINTS (cached in OUT)."""
+    folder = out / "targets"
+    folder.mkdir(exist_ok=True)
+    truth = None
+    targets = {}
+    for i, a in enumerate(REACH_SETPOINTS[:n], 1):
+        name = f"reach_t{i}"
+        path = folder / f"{plant_name}__{name}.ply"
+        if not path.exists():
+            truth = truth or SkinPredictor.for_plant(model_rig, plant_rig)
+            state = truth.skin.solve(truth.true_pressure_kpa(a), warm=False)
+            save_mesh(path, Mesh(state.nodes_m.copy(), state.triangles.astype(np.int32), name))
+        targets[name] = (load_mesh(path, units="m"), a)
+    return targets
+
+
+def plant_cases(args, model_rig, out: Path) -> list[tuple[str, object, list[tuple[str, Mesh, list | None]]]]:
+    """(plant name, plant rig, [(body, mesh, known setpoint or None)]) for every plant of the run."""
+    bodies = [b for b in args.bodies.split(",") if b]
+    cases = []
+    for plant_name in filter(None, args.plants.split(",")):
+        plant_rig = load_rig(rig_path(plant_name))
+        mine = []
+        for body in bodies:
+            reach = reach_manifest().get("bodies", {}).get(body)
+            if body.startswith("reach_") and (reach is None or reach["plant_rig"] != f"deploy/rigs/{plant_name}.toml"):
+                continue  # a reachable target belongs to its own plant
+            mine.append((body, load_target(body), None))
+        cases.append((plant_name, plant_rig, mine))
+    for seed in parse_seeds(args.variants):
+        plant_name = f"cablenet-{seed}"
+        plant_rig = variant_rig(model_rig, seed)
+        mine = [(b, load_target(b), None) for b in bodies if not b.startswith("reach_")]
+        mine += [(name, mesh, a) for name, (mesh, a) in
+                 variant_targets(model_rig, plant_rig, plant_name, args.reach_targets, out).items()]
+        cases.append((plant_name, plant_rig, mine))
+    return cases
+
+
 def cmd_run(args) -> int:
     model_rig = load_rig(rig_path(args.rig))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    for plant_name in args.plants.split(","):
-        plant_rig = load_rig(rig_path(plant_name))
-        for body in args.bodies.split(","):
-            if body.startswith("reach_") and reach_manifest()["bodies"][body]["plant_rig"] != \
-                    f"deploy/rigs/{plant_name}.toml":
-                continue  # a reachable target belongs to its own plant
-            mesh = load_target(body)
+    t_start = time.perf_counter()
+    for plant_name, plant_rig, bodies in plant_cases(args, model_rig, out):
+        for body, mesh, setpoint in bodies:
+            todo = [s for s in args.solvers.split(",")
+                    if args.force or not (out / f"solve__{plant_name}__{body}__{s}.json").exists()]
+            if not todo:
+                continue
+            if args.jobs is not None and time.perf_counter() - t_start > args.jobs:
+                print(f"--jobs {args.jobs:g} s spent: stopping; run again to go on", flush=True)
+                return 0
             best = reach_row(model_rig, plant_rig, plant_name, body, mesh, out, args.pose_mode)
-            for solver_name in args.solvers.split(","):
+            for solver_name in todo:
                 path = out / f"solve__{plant_name}__{body}__{solver_name}.json"
-                if path.exists() and not args.force:
-                    continue
                 row = solve_row(solver_name, model_rig, plant_rig, plant_name, body, mesh, best, args.seed,
-                                args.pose_mode)
+                                args.pose_mode, setpoint)
                 path.write_text(json.dumps(row, indent=1))
                 print(f"{plant_name:20s} {body:9s} {solver_name:11s} act {row['actuations']:3d} true mean "
                       f"{row['true_mean_mm']:6.3f} ({row['ratio']:.3f}x best {row['best_reachable_mm']:.3f}) "
@@ -311,7 +373,34 @@ def cmd_table(args) -> int:
               f"{np.median(to110):.1f} | {np.median([r['actuations'] for r in rs]):.1f} | "
               f"{np.median([r['ratio'] for r in rs]):.3f} | {np.median([r['hardware_s'] for r in rs]) / 60:.1f} |")
     print("\nA target a solver never brought within the bound counts as its budget + 1 in the medians.")
+    family = [r for r in rows if r["plant"].startswith("cablenet-")]
+    if family:
+        print()
+        family_table(family, order)
     return 0
+
+
+def family_table(rows: list[dict], order: list[str]) -> None:
+    """One line per solver and target kind over the whole plant family: the issue-24 table."""
+    print(f"| targets | solver | cases | median actuations to 1.05× + {ALLOW_MM} mm | reached it | "
+          "median to 1.05× | median ratio | worst ratio (case) | median scan noise mm | median rig min | "
+          "worst rig min |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    groups = {}
+    for r in rows:
+        kind = "reachable" if r["body"].startswith("reach") else "bodies"
+        groups.setdefault((kind, r["solver"]), []).append(r)
+    for (kind, solver), rs in sorted(groups.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]))):
+        allow = [w if (w := _within(r, 1.05)) is not None else r["budget"] + 1 for r in rs]
+        to105 = [r["to_1.05"] if r["to_1.05"] is not None else r["budget"] + 1 for r in rs]
+        worst = max(rs, key=lambda r: r["ratio"])
+        noise = [r["noise_mm"] for r in rs if r.get("noise_mm") is not None]
+        rig_min = [r["hardware_s"] / 60 for r in rs]
+        print(f"| {kind} | {solver} | {len(rs)} ({len({r['plant'] for r in rs})} plants) | {np.median(allow):.1f} | "
+              f"{sum(_within(r, 1.05) is not None for r in rs)}/{len(rs)} | {np.median(to105):.1f} | "
+              f"{np.median([r['ratio'] for r in rs]):.3f} | {worst['ratio']:.3f} ({worst['plant']} {worst['body']}) | "
+              f"{_fmt(float(np.median(noise)) if noise else None, '.3f')} | {np.median(rig_min):.1f} | "
+              f"{max(rig_min):.1f} |")
 
 
 # ---- the ϖ ablation ---------------------------------------------------------------------------------
@@ -373,6 +462,11 @@ def main(argv=None) -> int:
     r.add_argument("--plants", default="sim-mismatch,sim-mismatch-strong")
     r.add_argument("--bodies", default="reach_m1,reach_m2,reach_m3,reach_m4,reach_s1,reach_s2,reach_s3,reach_s4,"
                                        "dev_01,dev_02,dev_03,dev_04,dev_05,dev_06,dev_07,dev_08")
+    r.add_argument("--variants", default="", help="cable-net test plants by seed, e.g. 1-20 (simulation/cablenet)")
+    r.add_argument("--reach-targets", type=int, default=2, choices=range(0, len(REACH_SETPOINTS) + 1),
+                   help="reachable targets made on each variant at known setpoints")
+    r.add_argument("--jobs", type=float, default=None, metavar="SECONDS",
+                   help="start no new case after this much wall time (a re-run goes on where it stopped)")
     r.add_argument("--solvers", default=",".join(BUDGET))
     r.add_argument("--out", default="/tmp/mannequin-bench-solvers")
     r.add_argument("--seed", type=int, default=0)
