@@ -17,14 +17,16 @@ import numpy as np
 NOMINAL_SEED = 0
 
 # ranges the seeded draws come from (uniform unless said); each is a plausible spread of hand-built rigs
-STIFFNESS_N_PER_M = 2000.0  # E·t of the nominal skin (silicone ~200 kPa × ~10 mm)
+# E·t of the nominal skin (silicone ~200 kPa × 6 mm): 40 mm peak lift with one chamber at 10 kPa, as the
+# rig's own model is calibrated (43-51 mm, docs/skin.md), so bodies ask the same pressures of both
+STIFFNESS_N_PER_M = 1200.0
 STIFFNESS_SCALE = (0.6, 1.6)
 PRESTRETCH_AROUND = (1.0, 1.08)  # horizontal fibres (round the torso)
 PRESTRETCH_UP = (1.0, 1.02)  # vertical fibres
 STIFFENING = (-2.0, 4.0)  # β of the fibre law: < 0 softens, > 0 stiffens
 THICKNESS_UNEVEN = (0.0, 0.35)  # amplitude of the log-thickness field
 BENDING_SCALE = (0.3, 3.0)  # log-uniform
-HOLD_KPA = (0.0, 3.0)  # stitches' hold-down pressure
+HOLD_KPA = (0.0, 2.0)  # stitches' hold-down pressure
 HOLD_UNEVEN = (0.0, 0.6)  # its relative spread over the skin
 BORDER_BAND_M = (0.005, 0.03)  # bonded band at each side of the patch
 SPOTS = (0, 6)  # quilting spots bonded to the core
@@ -69,7 +71,7 @@ class NetVariant:
     stiffening: float = 0.0
     thickness_uneven: float = 0.0
     bending_scale: float = 1.0
-    hold_kpa: float = 1.5
+    hold_kpa: float = 1.0
     hold_uneven: float = 0.0
     border_band_m: tuple[float, float, float, float] = (0.015, 0.015, 0.015, 0.015)  # bottom, top, right, left
     spots: tuple[tuple[float, float, float], ...] = ()  # (x, y, radius) m

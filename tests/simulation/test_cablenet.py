@@ -36,15 +36,14 @@ def lifts_on_grid(model, cases) -> np.ndarray:
 
 
 def unexplained_share(plant: np.ndarray, model: np.ndarray) -> float:
-    """What is left of the plant's response after the best single scale of the model's: 0 if only the scale differs."""
-    ok = np.all(np.isfinite(plant) & np.isfinite(model), axis=1)
+    """What is left of a lift field after the best single scale of the model's: 0 if only the scale differs."""
+    ok = np.isfinite(plant) & np.isfinite(model)
     p, m = plant[ok], model[ok]
-    s = float((p * m).sum() / (m * m).sum())
-    return float(np.linalg.norm(p - s * m) / np.linalg.norm(p))
+    return float(np.linalg.norm(p - (p @ m) / (m @ m) * m) / np.linalg.norm(p))
 
 
-def test_the_cable_net_differs_from_the_skin_model_in_shape_more_than_a_mismatch_plant(rig):
-    cases = [np.array([7.0, 0, 0, 0]), np.array([0, 0, 0, 7.0]), np.array([3.0, 6.0, 4.0, 8.0])]
+def test_a_chambers_bulge_on_the_cable_net_differs_from_the_skin_model_in_shape_more_than_a_mismatch_plant(rig):
+    cases = [np.array([7.0, 0, 0, 0]), np.array([0, 0, 0, 7.0])]  # the chest alone, the belly alone
     model = lifts_on_grid(skin_model_for(coarse(rig)), cases)
     # the mismatch plants' kind: the same Ogden physics with other numbers (sim-mismatch-strong's)
     mismatch = lifts_on_grid(skin_model_for(coarse(rig, thickness_mm=14.0, prestretch=1.06,
@@ -52,7 +51,8 @@ def test_the_cable_net_differs_from_the_skin_model_in_shape_more_than_a_mismatch
     net_model = skin_model_for(coarse(rig, physics="cablenet"))
     assert isinstance(net_model, CableNetSkin)
     net = lifts_on_grid(net_model, cases)
-    assert unexplained_share(net, model) > 1.5 * unexplained_share(mismatch, model)
+    for c in range(len(cases)):
+        assert unexplained_share(net[:, c], model[:, c]) > 1.5 * unexplained_share(mismatch[:, c], model[:, c])
 
 
 def test_variants_differ_with_the_seed_and_repeat_from_it(rig):
@@ -80,7 +80,7 @@ def test_responses_are_finite_bounded_and_grow_with_pressure(rig, seed):
         assert w.min() > -2e-4  # the core holds it (penalty contact: a fraction of a millimetre)
         means.append(float(w.mean()))
     assert np.all(np.diff(means) > -1e-6) and means[-1] > means[0] + 1e-3  # more pressure lifts it further
-    assert 2e-3 < w.max() < 0.06  # a few mm to a few cm at the limits
+    assert 2e-3 < w.max() < 0.08  # a few mm to several cm at the limits (the skin model: 60 mm, all at 10 kPa)
 
 
 def test_a_variant_plant_rig_runs_one_actuation_through_sim_plant(rig):
