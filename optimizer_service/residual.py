@@ -220,10 +220,10 @@ class ModelObjective:
         d_start = float(r @ r)
         # ∂r/∂a of the (corrected) model: given or by differences, then rank-one (Broyden) updates
         jac = None if model_jac is None else np.asarray(model_jac, float) + (0.0 if correction is None else correction)
-        fresh = False
+        fresh, reused = False, model_jac is not None
         for _ in range(iters):
             if jac is None:
-                fresh = True
+                fresh, reused = True, False
                 jac = self.jac_a(a, xi)
                 if correction is not None:
                     jac = jac + correction
@@ -238,9 +238,9 @@ class ModelObjective:
             col = np.sqrt(np.maximum(np.einsum("ij,ij->j", full, full), 1e-12))
             step, pred = bounded_gn_step(full, r, lo_s, hi_s, col, mu=1e-4)
             if pred <= 1e-9 * max(float(r @ r), 1e-12):
-                if fresh:
+                if not reused:
                     break
-                jac = None  # a reused Jacobian sees no descent: differences before giving up
+                jac, reused = None, False  # the given Jacobian sees no descent: differences before giving up
                 continue
             t = 1.0
             for _ in range(4):  # backtrack on the nonlinear model
