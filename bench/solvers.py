@@ -162,8 +162,11 @@ class TimedPlant:
 
 
 def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str, mesh: Mesh, best: dict,
-              seed: int, pose_mode=None, setpoint_kpa=None) -> dict:
-    plant = TimedPlant(SimPlant(model_rig, plant_rig=plant_rig, seed=seed))
+              seed: int, pose_mode=None, setpoint_kpa=None, history: bool = True) -> dict:
+    sim = SimPlant(model_rig, plant_rig=plant_rig, seed=seed)
+    if not history:  # the plant without its pressure hysteresis and drift: it then answers as its truth does
+        sim.history = None
+    plant = TimedPlant(sim)
     budget = BUDGET.get(solver_name, 60)
     t0 = time.perf_counter()
     base_solver = "gds" if solver_name in ("dfols", "bobyqa") else solver_name
@@ -318,7 +321,7 @@ def cmd_run(args) -> int:
             for solver_name in todo:
                 path = out / f"solve__{plant_name}__{body}__{solver_name}.json"
                 row = solve_row(solver_name, model_rig, plant_rig, plant_name, body, mesh, best, args.seed,
-                                args.pose_mode, setpoint)
+                                args.pose_mode, setpoint, history=not args.no_history)
                 path.write_text(json.dumps(row, indent=1))
                 print(f"{plant_name:20s} {body:9s} {solver_name:11s} act {row['actuations']:3d} true mean "
                       f"{row['true_mean_mm']:6.3f} ({row['ratio']:.3f}x best {row['best_reachable_mm']:.3f}) "
@@ -467,6 +470,8 @@ def main(argv=None) -> int:
                    help="reachable targets made on each variant at known setpoints")
     r.add_argument("--jobs", type=float, default=None, metavar="SECONDS",
                    help="start no new case after this much wall time (a re-run goes on where it stopped)")
+    r.add_argument("--no-history", action="store_true",
+                   help="the plants without their pressure hysteresis and drift (use another --out)")
     r.add_argument("--solvers", default=",".join(BUDGET))
     r.add_argument("--out", default="/tmp/mannequin-bench-solvers")
     r.add_argument("--seed", type=int, default=0)
