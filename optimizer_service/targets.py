@@ -14,7 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from shared.errors import GeometryError, MannequinError
-from shared.geometry import MESH_SUFFIXES, Mesh, bodies_dir, detect_scale, load_mesh
+from shared.geometry import MESH_SUFFIXES, Mesh, bodies_dir, check_size, detect_scale, load_mesh
 
 from .anatomy import Registration, RegistrationError, clean_scan, cut_roi, register_body
 
@@ -26,9 +26,11 @@ REGISTRATION_FILE = "registration.json"
 
 
 def resolve_target(spec: str) -> Path:
-    """A mesh path, or a bundled body name (``dev_01`` → data/bodies/dev_01_roi.ply)."""
+    """A mesh path, or a bundled body name (``dev_01`` → data/bodies/dev_01_roi.ply); a file beyond the
+    size cap is refused here, from its header, before anything loads it (``shared.geometry.check_size``)."""
     p = Path(spec).expanduser()
     if p.is_file():
+        check_size(p)
         return p
     for candidate in (bodies_dir() / f"{spec}_roi.ply", bodies_dir() / f"{spec}.ply"):
         if candidate.is_file():

@@ -4,10 +4,18 @@ Everything in the project is in metres. A file in millimetres is recognised from
 torso spans 0.05–3 m, i.e. 50–3000 mm) and converted; a size that fits neither is rejected unless the
 caller names the units. The rigid transforms live in :mod:`shared.transforms` (pure numpy, no files);
 their names are re-exported here for older imports.
+
+A file's vertex (point) and triangle counts are read from its header (PLY, OFF, binary STL, PCD, glTF's
+accessors) or counted in its text (OBJ, ASCII STL, XYZ) before anything is loaded: a mesh beyond
+:data:`shared.messages.MAX_POINTS`, more than any message may carry, is refused at once instead of
+after minutes and gigabytes of loading.
 """
 
 from __future__ import annotations
 
+import json
+import re
+import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Literal
@@ -15,6 +23,7 @@ from typing import Literal
 import numpy as np
 
 from .errors import GeometryError
+from .messages import MAX_POINTS
 from .transforms import (invert_transform, make_transform, pose_delta, rotation_about,  # noqa: F401 (re-exported)
                          transform_normals, transform_points)
 
@@ -92,6 +101,123 @@ def _extent(points: np.ndarray) -> float:
     return float(np.ptp(points, axis=0).max()) if len(points) else 0.0
 
 
+HEADER_MAX_BYTES = 1 << 16  # a PLY/OFF/PCD header longer than this is not one
+SCAN_CHUNK_BYTES = 1 << 23  # text formats are counted in chunks of this size (bounded memory)
+STL_HEADER_BYTES, STL_FACET_BYTES = 84, 50  # binary STL: 80-byte header + uint32 count, 50 bytes a facet
+# The shortest text a vertex (point, facet) can take in a text format: a file smaller than the cap times
+# this cannot exceed the cap and is not counted.
+MIN_TEXT_BYTES = {"obj": len("v 0 0 0\n"), "stl": len("facet normal 0 0 0 outer loop vertex 0 0 0 "
+                                                     "vertex 0 0 0 vertex 0 0 0 endloop endfacet "),
+                  "xyz": len("0 0 0\n")}
+_PLY_ELEMENT = re.compile(rb"^element[ \t]+(\w+)[ \t]+(\d+)", re.M)
+_PCD_POINTS = re.compile(rb"^POINTS[ \t]+(\d+)", re.M)
+
+
+def _count_tokens(p: Path, tokens: tuple[bytes, ...]) -> list[int]:
+    """Occurrences of each token in the file, read in bounded chunks; the file's start counts as
+    following a newline (so b"\\nv " counts a first line "v ...")."""
+    counts = [0] * len(tokens)
+    tails = [b"\n"] * len(tokens)
+    with open(p, "rb") as f:
+        while chunk := f.read(SCAN_CHUNK_BYTES):
+            for i, token in enumerate(tokens):
+                text = tails[i] + chunk
+                counts[i] += text.count(token)
+                # shorter than the token: no whole one is counted twice, one cut by the chunk's end is next
+                tails[i] = text[len(text) - (len(token) - 1):]
+    return counts
+
+
+def _header(p: Path) -> bytes:
+    with open(p, "rb") as f:
+        return f.read(HEADER_MAX_BYTES)
+
+
+def _ply_counts(p: Path) -> tuple[int, int]:
+    head = _header(p)
+    end = head.find(b"end_header")
+    elements = {name: int(n) for name, n in _PLY_ELEMENT.findall(head if end < 0 else head[:end])}
+    return elements.get(b"vertex", 0), elements.get(b"face", 0)  # a polygon face is ≥ 1 triangle
+
+
+def _off_counts(p: Path) -> tuple[int, int]:
+    words = [w for ln in _header(p).splitlines() for w in ln.split(b"#")[0].split()][:3]
+    if len(words) < 3 or not words[0].endswith(b"OFF"):  # "OFF", then the vertex and face counts
+        return 0, 0
+    try:
+        return int(words[1]), int(words[2])
+    except ValueError:
+        return 0, 0
+
+
+def _stl_counts(p: Path, size: int) -> tuple[int, int]:
+    head = _header(p)[:STL_HEADER_BYTES]
+    if len(head) == STL_HEADER_BYTES:
+        n = struct.unpack_from("<I", head, 80)[0]
+        if size == STL_HEADER_BYTES + STL_FACET_BYTES * n:  # binary (even one whose header says "solid")
+            return 0, n  # its vertices (≤ 3 a facet, merged when loaded) are bounded by the facets
+    if size < MAX_POINTS * MIN_TEXT_BYTES["stl"]:
+        return 0, 0
+    return 0, _count_tokens(p, (b"endfacet",))[0]
+
+
+def _gltf_counts(p: Path) -> tuple[int, int]:
+    """Vertices: the POSITION accessors' counts; triangles: the index accessors' counts / 3."""
+    try:
+        if p.suffix.lower() == ".glb":  # 12-byte header, then the JSON chunk: length, b"JSON", text
+            with open(p, "rb") as f:
+                length = struct.unpack_from("<I", f.read(20), 12)[0]
+                doc = json.loads(f.read(min(length, HEADER_MAX_BYTES << 10)))
+        else:
+            doc = json.loads(p.read_bytes())
+        accessors = doc.get("accessors", [])
+        vertices = triangles = 0
+        for mesh in doc.get("meshes", []):
+            for prim in mesh.get("primitives", []):
+                if (i := prim.get("attributes", {}).get("POSITION")) is not None:
+                    vertices += int(accessors[i]["count"])
+                if (i := prim.get("indices")) is not None:
+                    triangles += int(accessors[i]["count"]) // 3
+        return vertices, triangles
+    except (ValueError, KeyError, IndexError, TypeError, AttributeError, struct.error):
+        return 0, 0  # not glTF as read here: Open3D says what is wrong with it
+
+
+def _file_counts(p: Path) -> tuple[int, int]:
+    """(vertices or points, triangles) as far as the file tells without loading it; 0 where it does not."""
+    suffix, size = p.suffix.lower(), p.stat().st_size
+    if suffix == ".ply":
+        return _ply_counts(p)
+    if suffix == ".off":
+        return _off_counts(p)
+    if suffix == ".stl":
+        return _stl_counts(p, size)
+    if suffix in (".gltf", ".glb"):
+        return _gltf_counts(p)
+    if suffix == ".pcd":
+        m = _PCD_POINTS.search(_header(p))
+        return (int(m.group(1)) if m else 0), 0
+    if suffix == ".obj":
+        if size < MAX_POINTS * MIN_TEXT_BYTES["obj"]:
+            return 0, 0
+        vertices, faces = _count_tokens(p, (b"\nv ", b"\nf "))
+        return vertices, faces
+    if size < MAX_POINTS * MIN_TEXT_BYTES["xyz"]:  # .xyz, .xyzn, .xyzrgb, .pts: a point a line
+        return 0, 0
+    return _count_tokens(p, (b"\n",))[0], 0
+
+
+def check_size(path: str | Path, *, what: str = "vertices") -> None:
+    """GeometryError if the file holds more vertices (``what``: points) or triangles than
+    :data:`~shared.messages.MAX_POINTS`, as read from its header or counted in its text, never loaded."""
+    p = Path(path)
+    vertices, triangles = _file_counts(p)
+    for n, name in ((vertices, what), (triangles, "triangles")):
+        if n > MAX_POINTS:
+            raise GeometryError(f"{p}: {n:,} {name}, more than the {MAX_POINTS:,} a mesh or cloud may have "
+                                "(decimate it first)")
+
+
 def load_mesh(path: str | Path, units: Units = "auto") -> Mesh:
     """Read a triangle mesh and return it in metres; GeometryError names the file and the problem."""
     import open3d as o3d
@@ -101,6 +227,7 @@ def load_mesh(path: str | Path, units: Units = "auto") -> Mesh:
         raise GeometryError(f"{p}: unsupported mesh format {p.suffix!r} (use one of {sorted(MESH_SUFFIXES)})")
     if not p.is_file():
         raise GeometryError(f"{p}: no such mesh file")
+    check_size(p)
     # Open3D prints a warning and returns an empty mesh on a bad file instead of raising.
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         m = o3d.io.read_triangle_mesh(str(p))
@@ -124,6 +251,7 @@ def load_point_cloud(path: str | Path, units: Units = "auto") -> tuple[np.ndarra
         raise GeometryError(f"{p}: unsupported point-cloud format {suffix!r}")
     if not p.is_file():
         raise GeometryError(f"{p}: no such point-cloud file")
+    check_size(p, what="points")
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         if suffix in MESH_SUFFIXES - CLOUD_SUFFIXES:
             m = o3d.io.read_triangle_mesh(str(p))
