@@ -127,7 +127,13 @@ class Job:
         return self._cancel.is_set()
 
     def resume(self) -> int:
-        """Replay the run folder's log into the solver; returns how many actuations were replayed."""
+        """Replay the run folder's log into the solver; returns how many actuations were replayed.
+
+        A torn last line (the previous run stopped mid-write: a crash, a full disk) is cut off first, and
+        the note says so, so that this run's appends start on a line of their own.
+        """
+        if (cut := self.run_folder.recover_log()) is not None:
+            self.note(cut)
         logged = self.run_folder.actuations()
         self.replayed = replay(self.solver, ((la.a_kpa, la.obs) for la in logged))
         if self.solver.history:

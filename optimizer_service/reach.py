@@ -24,6 +24,7 @@ import numpy as np
 from shared.cliargs import writable_folder
 from shared.config import DEFAULT_RIG, RigConfig, load_rig
 from shared.errors import MannequinError
+from shared.files import write_atomic
 from shared.geometry import Mesh
 from shared.units import MM_PER_M
 
@@ -170,7 +171,7 @@ def write_reach(out: Path, res: ReachResult, rig: RigConfig, target_name: str, f
     out.mkdir(parents=True, exist_ok=True)
     data = res.to_dict() | {"target": target_name, "rig": rig.name, "chambers": rig.chamber_names}
     path = out / "reach.json"
-    path.write_text(json.dumps(data, indent=1) + "\n")
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
     if figures:
         reach_figure(out / "reach.png", res, rig, target_name)
     return path
@@ -183,6 +184,8 @@ def reach_figure(path: Path, res: ReachResult, rig: RigConfig, target_name: str)
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
     from matplotlib.lines import Line2D
+
+    from .report import save_figure
 
     ev = res.evaluation
     m = ev.mask
@@ -213,8 +216,7 @@ def reach_figure(path: Path, res: ReachResult, rig: RigConfig, target_name: str)
     ax.set_title(f"{target_name}: best reachable mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm\n"
                  f"pose {res.pose_mode}{' (bound hit)' if res.pose_bound_hit else ''}; {a} kPa", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
     return path
 
 

@@ -1,4 +1,8 @@
-"""Reports of a solve: result.json (a superset of shared.messages.JobResult) and PNG figures (matplotlib Agg)."""
+"""Reports of a solve: result.json (a superset of shared.messages.JobResult) and PNG figures (matplotlib Agg).
+
+Every file is written atomically (``shared.files``): on a full disk or a crash a report is whole or absent,
+never a 0-byte result.json that a resume would refuse.
+"""
 
 from __future__ import annotations
 
@@ -8,7 +12,10 @@ from pathlib import Path
 import numpy as np
 
 from optimizer_service.solvers import SolveResult
+from shared.files import atomic_path, write_atomic
 from shared.messages import JobProgress, JobResult, to_builtins
+
+FIGURE_DPI = 110
 
 
 def progress_message(rec, *, job_id: str, stamp_ns: int) -> JobProgress:
@@ -72,10 +79,21 @@ def write_report(out_dir: Path, res: SolveResult, *, job_id: str, wall_s: float,
     data = result_dict(res, job_id=job_id, wall_s=wall_s, run_dir=str(out_dir), state=state,
                        chamber_names=chamber_names, extra=extra)
     path = out_dir / "result.json"
-    path.write_text(json.dumps(data, indent=1) + "\n")
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
     if figures:
         write_figures(out_dir, res, chamber_names, best_reachable_mm)
     return path
+
+
+def save_figure(fig, path: Path, dpi: int = FIGURE_DPI) -> None:
+    """Save a matplotlib figure atomically and close it (also when the save fails)."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        plt.close(fig)
 
 
 def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reachable_mm: float | None = None) -> list[Path]:
@@ -103,8 +121,7 @@ def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reacha
         ax.legend(loc="lower right", fontsize=7)
     fig.tight_layout()
     paths.append(out_dir / "error_map.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths[-1])
 
     n = np.arange(1, len(res.history) + 1)
     from matplotlib.ticker import MaxNLocator
@@ -145,8 +162,7 @@ def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reacha
                   + (f" ({res.broyden_steps} Broyden)" if res.broyden_steps else ""))
     fig.tight_layout()
     paths.append(out_dir / "convergence.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths[-1])
 
     a = np.array([h.a_kpa for h in res.history])
     steps = np.array([h.step for h in res.history])
@@ -162,6 +178,5 @@ def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reacha
     ax.legend(fontsize=7)
     fig.tight_layout()
     paths.append(out_dir / "pressures.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    save_figure(fig, paths[-1])
     return paths

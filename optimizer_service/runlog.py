@@ -13,16 +13,20 @@
                         on the model replays from the folder alone
 
 A line is written only after its actuation's scan was evaluated, and is flushed and fsync'ed, so a
-``kill -9`` loses at most the actuation in flight. A torn last line (a crash mid-write) is ignored
-on reading. Floats are written with Python's shortest round-trip repr, so replaying the log gives
+``kill -9`` loses at most the actuation in flight. A torn last line (a crash or a full disk mid-write)
+is ignored on reading, cut off by a failing append itself, and cut off on resuming (``recover_log``,
+said in events.log and the job's events) before anything is appended. Every other file is written
+atomically (``shared.files``: a temporary file, fsync, rename, fsync of the folder). Floats are written with Python's shortest round-trip repr, so replaying the log gives
 the solver bit-identical observations.
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import shutil
+import sys
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -32,12 +36,15 @@ import numpy as np
 from shared.config import RigConfig
 from shared.errors import MannequinError
 from shared.registry import DEFAULT_SOLVER
+from shared.files import atomic_path, fsync_dir, write_atomic
 from shared.geometry import Mesh, load_mesh, save_mesh
 from shared.units import now_ns
 
 from .solvers import Observation, Record
 
 
+LOG = "actuations.jsonl"
+TAIL_CHUNK_BYTES = 1 << 16  # the log's tail is searched backwards for its last newline in chunks of this
 MODEL_DIR = "model/"
 MODEL_FILES = ("core_full_mesh", "core_roi_mesh")  # what simulation.world's skin model reads from disk
 
@@ -94,8 +101,11 @@ class RunFolder:
         run = cls(path)
         run._write_json("job.json", msgspec.to_builtins(spec))
         run._write_json("rig.json", msgspec.to_builtins(run._keep_model_files(rig)))
-        save_mesh(path / "target.ply", target)
-        (path / "actuations.jsonl").touch()
+        with atomic_path(path / "target.ply") as tmp:
+            save_mesh(tmp, target)
+        (path / LOG).touch()
+        fsync_dir(path)
+        fsync_dir(path.parent)  # the folder itself
         return run
 
     def _keep_model_files(self, rig: RigConfig) -> RigConfig:
@@ -105,21 +115,21 @@ class RunFolder:
             src = rig.resolve(getattr(rig.simulation, field))
             if src.is_file():
                 (self.path / "model").mkdir(exist_ok=True)
-                shutil.copyfile(src, self.path / "model" / f"{field}{src.suffix}")
+                with atomic_path(self.path / "model" / f"{field}{src.suffix}") as tmp:
+                    shutil.copyfile(src, tmp)
                 changes[field] = f"{MODEL_DIR}{field}{src.suffix}"
         return msgspec.structs.replace(rig, simulation=msgspec.structs.replace(rig.simulation, **changes)) \
             if changes else rig
 
     def _write_json(self, name: str, obj) -> None:
-        tmp = self.path / f".{name}.tmp"
-        with open(tmp, "w") as f:
-            json.dump(obj, f, indent=1)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, self.path / name)  # atomic: a reader never sees half a file
+        write_atomic(self.path / name, json.dumps(obj, indent=1))  # a reader never sees half a file
 
     def append(self, rec: Record) -> None:
-        """Append one actuation and force it to disk before returning."""
+        """Append one actuation and force it to disk before returning.
+
+        A write that fails part-way (a full disk) is cut back off before the error goes on, so the log
+        never holds half a line that the next append would run into.
+        """
         line = json.dumps({
             "actuation": rec.actuation, "step": rec.step, "kind": rec.kind, "a_kpa": _floats(rec.a_kpa),
             "pressure_kpa": _floats(rec.obs.pressure_kpa), "points_m": _floats(rec.obs.points_m),
@@ -128,14 +138,58 @@ class RunFolder:
             "D": float(rec.D), "mean_err_mm": float(rec.mean_err_mm),
             "max_err_mm": float(rec.max_err_mm), "pose": _floats(rec.pose),
             "stamp_ns": now_ns()}, allow_nan=False)
-        with open(self.path / "actuations.jsonl", "a") as f:
-            f.write(line + "\n")
+        data = memoryview((line + "\n").encode())
+        fd = os.open(self.path / LOG, os.O_WRONLY | os.O_APPEND)
+        try:
+            start = os.fstat(fd).st_size
+            try:
+                while data:
+                    data = data[os.write(fd, data):]
+                os.fsync(fd)
+            except BaseException:
+                with contextlib.suppress(OSError):
+                    os.ftruncate(fd, start)
+                raise
+        finally:
+            os.close(fd)
+
+    def recover_log(self) -> str | None:
+        """Cut a torn last line off the log (a write cut short by a crash or a full disk), so that appends
+        go on from the last whole line; returns what was cut, for the job's events, or None."""
+        p = self.path / LOG
+        if not p.exists():
+            raise RunFolderError(f"{p}: missing (is {self.path} a run folder?)")
+        with open(p, "r+b") as f:
+            size = f.seek(0, os.SEEK_END)
+            keep = 0
+            pos = size
+            while pos > 0:
+                step = min(TAIL_CHUNK_BYTES, pos)
+                pos -= step
+                f.seek(pos)
+                newline = f.read(step).rfind(b"\n")
+                if newline >= 0:
+                    keep = pos + newline + 1
+                    break
+            if keep == size:
+                return None
+            f.seek(0)
+            whole = f.read(keep).count(b"\n")
+            f.truncate(keep)
             f.flush()
             os.fsync(f.fileno())
+        return (f"{LOG}: cut a torn last line ({size - keep} bytes after line {whole}, a write cut short by a "
+                f"crash or a full disk); the log goes on from its {whole} whole lines")
 
     def note(self, text: str) -> None:
-        with open(self.path / "events.log", "a") as f:
-            f.write(f"{now_ns()} {text}\n")
+        """A line of events.log; a note that cannot be written (a full disk) is said on stderr, never raised:
+        it must not stop a job from bringing the rig to rest."""
+        try:
+            with open(self.path / "events.log", "a") as f:
+                f.write(f"{now_ns()} {text}\n")
+        except OSError as exc:
+            print(f"mannequin optimizer: {self.path / 'events.log'}: not written ({exc}): {text}",
+                  file=sys.stderr, flush=True)
 
     def write_result(self, result: dict) -> None:
         self._write_json("result.json", result)
@@ -175,7 +229,7 @@ class RunFolder:
 
     def actuations(self) -> list[LoggedActuation]:
         """Every complete line of the log, in order; a torn last line is dropped."""
-        p = self.path / "actuations.jsonl"
+        p = self.path / LOG
         if not p.exists():
             raise RunFolderError(f"{p}: missing (is {self.path} a run folder?)")
         out: list[LoggedActuation] = []

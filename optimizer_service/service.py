@@ -21,6 +21,7 @@ import zenoh
 from shared import messages as msg
 from shared.config import DEFAULT_RIG, RigConfig, load_rig
 from shared.errors import GeometryError, MannequinError, PayloadError
+from shared.files import write_atomic
 from shared.geometry import Mesh, load_mesh
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
@@ -179,7 +180,7 @@ class OptimizerService:
         try:
             run = RunFolder.create(self.run_root, spec, self.rig, target)
             if req.target_registration is not None:  # the target was cut from a full-body scan
-                (run.path / "registration.json").write_text(req.target_registration)
+                write_atomic(run.path / "registration.json", req.target_registration)
             return self._start(spec, target, run, resume=False)
         except (MannequinError, OSError) as exc:
             return self._refuse(f"cannot start the job: {exc}")

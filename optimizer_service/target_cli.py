@@ -57,6 +57,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, written: lis
     import open3d  # noqa: F401  (loaded here, before "reading": the registration needs it anyway)
 
     from shared.config import load_rig
+    from shared.files import atomic_path, write_atomic
     from shared.geometry import MESH_SUFFIXES, save_mesh
 
     from .targets import load_target, registration_record, resolve_target
@@ -75,13 +76,14 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, written: lis
     for line in loaded.notices:
         print(f"  {line}")
     written.append(args.out)
-    save_mesh(args.out, loaded.mesh)
+    with atomic_path(args.out) as tmp:
+        save_mesh(tmp, loaded.mesh)
     report = registration_record(loaded)
     report["target"] = str(args.out)
     report["rig"] = {"name": rig.name, "roi_x_range_m": list(rig.roi.x_range_m), "roi_y_range_m": list(rig.roi.y_range_m)}
     json_path = args.out.with_suffix(".json")
     written.append(json_path)
-    json_path.write_text(json.dumps(report, indent=1))
+    write_atomic(json_path, json.dumps(report, indent=1))
     reg = loaded.registration
     g = ", ".join(f"{k} {v * 100:.1f} cm" for k, v in reg.girths_m.items())
     print(f"{PROG}: {loaded.path.name} → {args.out} ({len(loaded.mesh.triangles)} triangles); girths: {g}")
@@ -101,6 +103,8 @@ def draw(loaded, rig, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from .report import save_figure
 
     body, roi, reg = loaded.body, loaded.mesh, loaded.registration
     v = body.vertices
@@ -138,8 +142,7 @@ def draw(loaded, rig, path: Path) -> None:
     fig.suptitle(f"{loaded.path.name}: registered by its anatomy ({reg.natural_waist_rule}); "
                  f"scan rotated {ang:.1f}° into the mannequin frame", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 if __name__ == "__main__":

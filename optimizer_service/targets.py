@@ -14,6 +14,7 @@ from typing import NamedTuple
 import numpy as np
 
 from shared.errors import GeometryError, MannequinError
+from shared.files import write_atomic
 from shared.geometry import MESH_SUFFIXES, Mesh, bodies_dir, check_size, detect_scale, load_mesh
 
 from .anatomy import Registration, RegistrationError, clean_scan, cut_roi, register_body
@@ -206,7 +207,7 @@ def write_registration(run_dir: str | Path, loaded: LoadedTarget) -> Path | None
         return None
     p = Path(run_dir) / REGISTRATION_FILE
     p.parent.mkdir(parents=True, exist_ok=True)
-    p.write_text(json.dumps(rec, indent=1))
+    write_atomic(p, json.dumps(rec, indent=1))
     return p
 
 
