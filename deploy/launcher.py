@@ -1,7 +1,9 @@
 """``mannequin up``: a local Zenoh router and the rig's services as supervised child processes.
 
 Every child runs in its own process group, so a stop reaches whatever it started too (SIGTERM to the
-group, SIGKILL after a grace period). A crashed child is restarted with exponential back-off; one that
+group, SIGKILL after a grace period), and so does a child's own end: when a child exits (a crash, a
+``kill -9``) whatever is left in its group (the sim's skin-model worker, multiprocessing's resource
+tracker) is SIGKILLed before the restart. A crashed child is restarted with exponential back-off; one that
 keeps crashing is given up on with a message naming its log file. Readiness is the child's
 ``mannequin NAME: ready`` line and its ``health/NAME`` liveliness token.
 
@@ -422,6 +424,9 @@ class Stack:
                 for st in self._states.values():
                     if st.state in ("starting", "ready") and st.popen is not None and st.popen.poll() is not None:
                         st.last_exit = st.popen.returncode
+                        # what the dead child left in its process group (a worker, multiprocessing's
+                        # resource tracker) goes with it, before a restart: nothing outlives its service
+                        _signal_group(st.popen.pid, signal.SIGKILL)
                         if st.reader is not None:
                             st.reader.join(0.2)  # let the last lines reach the log first
                         self._on_exit(st)

@@ -8,7 +8,11 @@ it directly with their own clock.
 
 from __future__ import annotations
 
+import ctypes
 import multiprocessing
+import os
+import signal
+import sys
 from concurrent.futures import Future, ProcessPoolExecutor
 from dataclasses import dataclass
 
@@ -21,11 +25,29 @@ from .skin import SkinSolveError
 from .world import settling_for, skin_model_for
 
 _WORKER_MODEL = None
+_PR_SET_PDEATHSIG = 1  # linux/prctl.h
 
 
-def _worker_init(rig_json: bytes) -> None:
+def die_with_parent(parent_pid: int) -> None:
+    """Linux: the kernel SIGKILLs this process when its parent dies (a ``kill -9`` of the sim included),
+    so a worker never outlives the process it works for; exits at once if the parent is already gone."""
+    if not sys.platform.startswith("linux"):
+        return
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.prctl(_PR_SET_PDEATHSIG, int(signal.SIGKILL), 0, 0, 0) != 0:
+        raise OSError(ctypes.get_errno(), "prctl(PR_SET_PDEATHSIG) failed")
+    if os.getppid() != parent_pid:  # the parent died before the prctl took effect
+        os._exit(1)
+
+
+def _worker_init(rig_json: bytes, parent_pid: int) -> None:
     global _WORKER_MODEL
+    die_with_parent(parent_pid)
     _WORKER_MODEL = skin_model_for(msgspec.json.decode(rig_json, type=RigConfig))
+
+
+def _worker_ready() -> bool:
+    return True
 
 
 def _worker_solve(pressure_kpa: np.ndarray):
@@ -56,7 +78,9 @@ class VirtualWorld:
     ``background=True`` solves the equilibrium in a worker process: the rig process also runs the
     microcontroller emulator, whose reports must keep their period while a solve takes 0.1-0.5 s
     (in one process the solve starved the emulator's thread and the bridge saw stale reports).
-    Meanwhile the visible shape keeps following the last equilibrium.
+    Meanwhile the visible shape keeps following the last equilibrium. The worker starts with the world
+    (its skin model is built while the rig starts, not on the first pressure change) and dies with the
+    process that started it (``die_with_parent``), however that one ends.
     """
 
     def __init__(self, rig: RigConfig, *, background: bool = False):
@@ -67,7 +91,9 @@ class VirtualWorld:
         self._stale_since_s: float | None = None  # pressures left the solved-for ones (beyond the threshold)
         if background:
             self._pool = ProcessPoolExecutor(1, mp_context=multiprocessing.get_context("spawn"),
-                                             initializer=_worker_init, initargs=(msgspec.json.encode(rig),))
+                                             initializer=_worker_init,
+                                             initargs=(msgspec.json.encode(rig), os.getpid()))
+            self._pool.submit(_worker_ready)  # starts the worker now (from this thread: its parent-death tie)
         self.settling = settling_for(rig, self.model)
         self.threshold_kpa = rig.simulation.resolve_threshold_kpa
         self._solved_for = np.zeros(rig.k)

@@ -221,3 +221,22 @@ def test_watcher_uses_the_zenoh_config_file(tmp_path):
                 zenoh_config=cfg, out=out) as stack:
         assert stack.wait_ready(30), out.text()
         assert "viafile" in stack.alive()
+
+
+def test_a_killed_service_takes_what_it_left_in_its_group_with_it_before_the_restart(tmp_path):
+    """Issue 26.6: a kill -9 of a service used to orphan its own children (the sim's skin worker) for good."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    st = tmp_path / "k.jsonl"
+    out = _Buf()
+    policy = RestartPolicy(backoff_initial_s=0.2, max_restarts=5)
+    with _stack(tmp_path, [fake_spec("victim", endpoint, st, "--grandchild")], endpoint=endpoint, policy=policy,
+                out=out) as stack:
+        assert stack.wait_ready(60), out.text()
+        first = starts(st)[0]
+        assert pid_alive(first["pid"]) and pid_alive(first["grandchild"])
+        os.kill(first["pid"], signal.SIGKILL)  # the service only, as the probe killed the sim
+        wait_until(lambda: len(starts(st)) == 2, 60, "the restart")
+        wait_until(lambda: not pid_alive(first["grandchild"]), 20, "the dead service's child to be reaped")
+        second = starts(st)[1]
+        assert pid_alive(second["pid"]) and pid_alive(second["grandchild"])  # the new one is left alone
+    assert not pid_alive(second["pid"]) and not pid_alive(second["grandchild"])

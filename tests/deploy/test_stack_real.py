@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 
+import psutil
 import pytest
 
 from deploy.launcher import Stack
@@ -15,7 +16,7 @@ from shared.config import load_rig
 from shared.keys import Keys
 from shared.session import make_zenoh_config, open_session, services_present
 from tests.deploy.helpers import pid_alive
-from tests.support import ROOT, free_tcp_port
+from tests.support import ROOT, free_tcp_port, wait_until
 
 pytestmark = pytest.mark.slow
 
@@ -54,7 +55,12 @@ def test_stack_of_real_services(tmp_path):
             state = m.decode(sub.recv().payload.to_bytes(), m.BridgeState)
             assert len(state.measured_kpa) == rig.k
             sub.undeclare()
+        # issue 26.6: nothing a service started outlives a stopped stack (the sim's skin worker, 224 MB,
+        # and multiprocessing's resource tracker were found 43 minutes later)
+        sim = psutil.Process(stack.states()["sim"].pid)
+        wait_until(lambda: len(sim.children(recursive=True)) >= 2, 60, "the sim's skin worker and resource tracker")
+        family = pids + [k.pid for p in pids for k in psutil.Process(p).children(recursive=True)]
     finally:
         stack.stop()
     assert all(st.state == "stopped" for st in stack.states().values())
-    assert not any(pid_alive(p) for p in pids)
+    assert not [p for p in family if pid_alive(p)], "left behind by a stopped stack"

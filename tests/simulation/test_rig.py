@@ -1,8 +1,10 @@
 """The virtual rig: the world follows true pressures with the settling lag; the rig process publishes it."""
 
+import os
 import signal
 
 import numpy as np
+import psutil
 import pytest
 import zenoh
 
@@ -11,6 +13,7 @@ from shared.config import ZenohConfig, load_rig
 from shared.keys import Keys
 from shared.session import make_zenoh_config, open_session
 from simulation.rig import VirtualWorld
+from tests.deploy.helpers import pid_alive
 from tests.support import Proc, mannequin, wait_until
 
 
@@ -93,3 +96,41 @@ def test_background_solves_give_the_same_world(rig):
         assert b.settled and background.failed_solves == 0 and b.valid_s == 100.0
     finally:
         background.close()
+
+
+def _workers(sim: psutil.Process) -> dict[str, int]:
+    """The sim's multiprocessing children: its skin-model worker and the resource tracker."""
+    out = {}
+    for child in sim.children(recursive=True):
+        try:
+            argv = " ".join(child.cmdline())
+        except psutil.Error:
+            continue
+        if "resource_tracker" in argv:
+            out["resource tracker"] = child.pid
+        elif "multiprocessing" in argv:
+            out["skin worker"] = child.pid
+    return out
+
+
+def test_a_killed_sim_takes_its_skin_worker_and_resource_tracker_with_it(router, tmp_path):
+    """Issue 26.6: after a kill -9 of the sim its 224 MB worker and the resource tracker lived on."""
+    link = tmp_path / "tty"
+    proc = Proc(mannequin("sim", "--connect", router, "--link", str(link)), "sim-killed", tmp_path)
+    try:
+        proc.wait_for(r"mannequin sim: ready", 60)
+        sim = psutil.Process(proc.popen.pid)
+        workers = wait_until(lambda: w if len(w := _workers(sim)) == 2 else None, 60,
+                             "the skin worker and the resource tracker")
+        os.kill(sim.pid, signal.SIGKILL)  # the sim alone, not its process group
+        proc.popen.wait(10)
+        wait_until(lambda: not any(pid_alive(p) for p in workers.values()), 20,
+                   f"the sim's workers {workers} to die with it")
+    finally:
+        if proc.popen.poll() is None:
+            proc.signal(signal.SIGKILL)
+        proc.stop()
+        try:
+            os.killpg(proc.popen.pid, signal.SIGKILL)  # the test failed: leave no orphan behind
+        except ProcessLookupError:
+            pass
