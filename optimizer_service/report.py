@@ -7,6 +7,7 @@ never a 0-byte result.json that a resume would refuse.
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ from shared.files import atomic_path, write_atomic
 from shared.messages import JobProgress, JobResult, to_builtins
 
 FIGURE_DPI = 110
+FIGURE_THREAD = ThreadPoolExecutor(1, thread_name_prefix="report-figures")
 
 
 def progress_message(rec, *, job_id: str, stamp_ns: int) -> JobProgress:
@@ -97,7 +99,16 @@ def save_figure(fig, path: Path, dpi: int = FIGURE_DPI) -> None:
 
 
 def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reachable_mm: float | None = None) -> list[Path]:
-    """error_map.png (final surface coloured by error, mm), convergence.png, pressures.png."""
+    """error_map.png (final surface coloured by error, mm), convergence.png, pressures.png.
+
+    Drawn on one long-lived thread (``FIGURE_THREAD``), whichever thread asks: matplotlib caches its
+    FreeType fonts per font file *and thread* (up to 64), so every job's own thread loaded and kept
+    its own copies (the job service held 7 of DejaVuSans.ttf open after 40 jobs).
+    """
+    return FIGURE_THREAD.submit(_draw_figures, out_dir, res, chamber_names, best_reachable_mm).result()
+
+
+def _draw_figures(out_dir: Path, res: SolveResult, chamber_names, best_reachable_mm) -> list[Path]:
     import matplotlib
 
     matplotlib.use("Agg")

@@ -10,6 +10,8 @@ thread, never answered inside a Zenoh callback.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import gc
 import sys
 import threading
@@ -41,14 +43,40 @@ def new_job_id() -> str:
     return f"job-{now_ns() // 1_000_000_000}-{uuid.uuid4().hex[:6]}"
 
 
+def _malloc_trim():
+    """glibc's ``malloc_trim`` (None elsewhere: musl, macOS)."""
+    name = ctypes.util.find_library("c")
+    try:
+        return getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+    except OSError:
+        return None
+
+
+_MALLOC_TRIM = _malloc_trim()
+
+
+def trim_heap() -> None:
+    """Give the free pages inside glibc's heaps (every thread's arena) back to the system.
+
+    Memory a job freed stays in the heaps of the threads that allocated it (the job's own thread,
+    Zenoh's), reusable but resident: the optimizer grew to a plateau over its first jobs, its live
+    memory flat (docs/BENCHMARKS.md, run-data).
+    """
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
 def release_job(job: Job) -> int:
     """Free a finished job's memory (its status stays); returns the unreachable objects collected.
 
     A job's objects are cyclic garbage once it ends, and only the interpreter's full collection frees
     them: rare in a long-lived process, so each job's tens of MB stayed (docs/BENCHMARKS.md, soak).
+    What was freed then goes back to the system (``trim_heap``).
     """
     job.release()
-    return gc.collect()
+    collected = gc.collect()
+    trim_heap()
+    return collected
 
 
 class _ResumeFailed(Exception):

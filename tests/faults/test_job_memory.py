@@ -7,18 +7,25 @@ the job service's own end of a job. bench/job_memory.py measures the resident me
 the traced Python heap, too slow for the suite).
 """
 
+import ctypes
+import ctypes.util
 import gc
+import os
+import threading
 import weakref
+from pathlib import Path
 
 import matplotlib.figure
 import numpy as np
 import pytest
 
 from optimizer_service.jobs import Job
+from optimizer_service.report import write_figures
 from optimizer_service.runlog import JobSpec, RunFolder
 from optimizer_service.service import release_job
 from shared.config import load_rig
 from tests.optimizer.analytic import AnalyticPlant, AnalyticSurface
+from tests.support import wait_until
 
 
 @pytest.fixture(scope="module")
@@ -62,3 +69,66 @@ def test_release_frees_the_solver_and_the_report_figures_and_keeps_the_status(ri
     assert job.status() == status  # what `mannequin status` shows of the last job is unchanged
     assert status.actuations == 3 and status.state == "done"
 
+
+
+def _open_font_files() -> int:
+    fds = Path("/proc/self/fd")
+    out = 0
+    for fd in fds.iterdir():
+        try:
+            out += os.readlink(fd).endswith(".ttf")
+        except OSError:  # closed meanwhile
+            pass
+    return out
+
+
+def test_reports_drawn_from_many_job_threads_share_one_set_of_fonts(rig, target, tmp_path):
+    """Issue 26.5: matplotlib caches a FreeType font per font file and thread; every job's own thread
+    loaded and kept its own (7 copies of DejaVuSans.ttf open in the optimizer after 40 jobs)."""
+    job = _job(rig, target, tmp_path, 0)
+    job.run()  # its report's fonts are loaded now
+    res = job.solver.result()
+    before = _open_font_files()
+    go, drawn = threading.Event(), []
+
+    def report(i):  # threads alive at once: distinct thread ids, as the service's job threads had
+        write_figures(tmp_path / f"r{i}", res)
+        drawn.append(i)
+        go.wait(60)
+
+    threads = [threading.Thread(target=report, args=(i,)) for i in range(3)]
+    for t in threads:
+        (tmp_path / f"r{threads.index(t)}").mkdir()
+        t.start()
+    wait_until(lambda: len(drawn) == 3, 120, "three reports")
+    during = _open_font_files()
+    go.set()
+    for t in threads:
+        t.join(60)
+    assert during == before, (before, during)
+
+
+CHURN_MB = 80  # what the "job thread" allocates in small blocks and frees
+
+
+@pytest.mark.skipif(not hasattr(ctypes.CDLL(ctypes.util.find_library("c")), "malloc_trim"),
+                    reason="not glibc: no malloc_trim")
+def test_release_gives_the_freed_heap_back_to_the_system(rig, target, tmp_path):
+    """What a job freed stayed resident in glibc's heaps (the optimizer's plateau); release_job trims it."""
+    held = []
+
+    def churn():  # a job thread's small allocations, freed when it ends
+        held.extend(bytearray(2000) for _ in range(CHURN_MB * 500))
+        held.clear()
+
+    t = threading.Thread(target=churn)
+    t.start()
+    t.join()
+    rss_freed = _rss_mb()
+    release_job(_job(rig, target, tmp_path, 1))
+    assert _rss_mb() < rss_freed - CHURN_MB / 4, (rss_freed, _rss_mb())  # without the trim: ~0 back
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
