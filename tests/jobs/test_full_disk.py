@@ -32,8 +32,11 @@ def small_fs(tmp_path):
     """A real 3 MB filesystem (tmpfs), unmounted afterwards."""
     mnt = tmp_path / "fs"
     mnt.mkdir()
-    done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={FS_SIZE}", "tmpfs", str(mnt)],
-                          capture_output=True, text=True)
+    try:
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={FS_SIZE}", "tmpfs", str(mnt)],
+                              capture_output=True, text=True)
+    except FileNotFoundError:
+        pytest.skip("no mount command here: cannot make a small filesystem")
     if done.returncode != 0:
         pytest.skip(f"cannot mount a {FS_SIZE} tmpfs here (needs root / CAP_SYS_ADMIN): {done.stderr.strip()}")
     try:
