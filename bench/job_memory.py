@@ -177,8 +177,8 @@ def stack_main(args) -> int:
                 raise SystemExit(f"the stack did not come up (see {logs})")
         opt = _optimizer_process(up, own)
         print(f"pid {opt.pid} (optimizer) stack on {endpoint}, rig {name}, {args.jobs} x mannequin run "
-              f"{args.target} --max-actuations {args.max_actuations}; RSS at start {opt.memory_info().rss / 1e6:.1f} MB",
-              flush=True)
+              f"{args.target} --max-actuations {args.max_actuations}; "
+              f"RSS at start {opt.memory_info().rss / 1e6:.1f} MB", flush=True)
         for i in range(args.jobs):
             t0 = time.monotonic()
             done = subprocess.run([py, "-m", "shared.cli", "run", args.target, "--rig", str(rig_path),

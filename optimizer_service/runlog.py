@@ -16,8 +16,9 @@ A line is written only after its actuation's scan was evaluated, and is flushed 
 ``kill -9`` loses at most the actuation in flight. A torn last line (a crash or a full disk mid-write)
 is ignored on reading, cut off by a failing append itself, and cut off on resuming (``recover_log``,
 said in events.log and the job's events) before anything is appended. Every other file is written
-atomically (``shared.files``: a temporary file, fsync, rename, fsync of the folder). Floats are written with Python's shortest round-trip repr, so replaying the log gives
-the solver bit-identical observations.
+atomically (``shared.files``: a temporary file, fsync, rename, fsync of the folder). Floats are
+written with Python's shortest round-trip repr, so replaying the log gives the solver bit-identical
+observations.
 """
 
 from __future__ import annotations
