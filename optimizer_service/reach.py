@@ -24,6 +24,7 @@ import numpy as np
 from shared.cliargs import writable_folder
 from shared.config import DEFAULT_RIG, RigConfig, load_rig
 from shared.errors import MannequinError
+from shared.files import write_atomic
 from shared.geometry import Mesh
 from shared.units import MM_PER_M
 
@@ -170,7 +171,7 @@ def write_reach(out: Path, res: ReachResult, rig: RigConfig, target_name: str, f
     out.mkdir(parents=True, exist_ok=True)
     data = res.to_dict() | {"target": target_name, "rig": rig.name, "chambers": rig.chamber_names}
     path = out / "reach.json"
-    path.write_text(json.dumps(data, indent=1) + "\n")
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
     if figures:
         reach_figure(out / "reach.png", res, rig, target_name)
     return path
@@ -219,12 +220,10 @@ def reach_figure_of(res: ReachResult, rig: RigConfig, target_name: str):
 
 
 def reach_figure(path: Path, res: ReachResult, rig: RigConfig, target_name: str) -> Path:
-    """Write :func:`reach_figure_of` to ``path`` (PNG)."""
-    import matplotlib.pyplot as plt
+    """Write :func:`reach_figure_of` to ``path`` (PNG, atomically)."""
+    from .report import save_figure
 
-    fig = reach_figure_of(res, rig, target_name)
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    save_figure(reach_figure_of(res, rig, target_name), path)
     return path
 
 

@@ -1,14 +1,23 @@
-"""Reports of a solve: result.json (a superset of shared.messages.JobResult) and PNG figures (matplotlib Agg)."""
+"""Reports of a solve: result.json (a superset of shared.messages.JobResult) and PNG figures (matplotlib Agg).
+
+Every file is written atomically (``shared.files``): on a full disk or a crash a report is whole or absent,
+never a 0-byte result.json that a resume would refuse.
+"""
 
 from __future__ import annotations
 
 import json
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from optimizer_service.solvers import SolveResult
+from shared.files import atomic_path, write_atomic
 from shared.messages import JobProgress, JobResult, to_builtins
+
+FIGURE_DPI = 110
+FIGURE_THREAD = ThreadPoolExecutor(1, thread_name_prefix="report-figures")
 
 
 def progress_message(rec, *, job_id: str, stamp_ns: int) -> JobProgress:
@@ -73,10 +82,21 @@ def write_report(out_dir: Path, res: SolveResult, *, job_id: str, wall_s: float,
     data = result_dict(res, job_id=job_id, wall_s=wall_s, run_dir=str(out_dir), state=state,
                        chamber_names=chamber_names, extra=extra)
     path = out_dir / "result.json"
-    path.write_text(json.dumps(data, indent=1) + "\n")
+    write_atomic(path, json.dumps(data, indent=1) + "\n")
     if figures:
         write_figures(out_dir, res, chamber_names, best_reachable_mm, limits_kpa)
     return path
+
+
+def save_figure(fig, path: Path, dpi: int = FIGURE_DPI) -> None:
+    """Save a matplotlib figure atomically and close it (also when the save fails)."""
+    import matplotlib.pyplot as plt
+
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        plt.close(fig)
 
 
 ZERO_KPA = 1e-9  # an actuation with every pressure within this of 0 is the zero-pressure (rest) shape
@@ -233,25 +253,20 @@ def pressures_figure(res: SolveResult, chamber_names=(), limits_kpa=None):
 
 def write_figures(out_dir: Path, res: SolveResult, chamber_names=(), best_reachable_mm: float | None = None,
                   limits_kpa=None) -> list[Path]:
-    """error_map.png (final surface coloured by error, mm), convergence.png, pressures.png."""
-    import matplotlib
+    """error_map.png (final surface coloured by error, mm), convergence.png, pressures.png.
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    Drawn on one long-lived thread (``FIGURE_THREAD``), whichever thread asks: matplotlib caches its
+    FreeType fonts per font file *and thread* (up to 64), so every job's own thread loaded and kept
+    its own copies (the job service held 7 of DejaVuSans.ttf open after 40 jobs).
+    """
+    return FIGURE_THREAD.submit(_draw_figures, out_dir, res, chamber_names, best_reachable_mm, limits_kpa).result()
 
+
+def _draw_figures(out_dir: Path, res: SolveResult, chamber_names, best_reachable_mm, limits_kpa) -> list[Path]:
     paths = []
-    fig = error_map_figure(res)
-    paths.append(out_dir / "error_map.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-
-    fig = convergence_figure(res, best_reachable_mm)
-    paths.append(out_dir / "convergence.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
-
-    fig = pressures_figure(res, chamber_names, limits_kpa)
-    paths.append(out_dir / "pressures.png")
-    fig.savefig(paths[-1], dpi=110)
-    plt.close(fig)
+    for name, draw in (("error_map.png", lambda: error_map_figure(res)),
+                       ("convergence.png", lambda: convergence_figure(res, best_reachable_mm)),
+                       ("pressures.png", lambda: pressures_figure(res, chamber_names, limits_kpa))):
+        paths.append(out_dir / name)
+        save_figure(draw(), paths[-1])
     return paths

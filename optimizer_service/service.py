@@ -10,6 +10,8 @@ thread, never answered inside a Zenoh callback.
 from __future__ import annotations
 
 import argparse
+import ctypes
+import ctypes.util
 import gc
 import sys
 import threading
@@ -22,6 +24,7 @@ import zenoh
 from shared import messages as msg, priority
 from shared.config import DEFAULT_RIG, RigConfig, load_rig, with_calibration
 from shared.errors import ConfigError, GeometryError, MannequinError, PayloadError
+from shared.files import write_atomic
 from shared.geometry import Mesh, load_mesh
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
@@ -42,14 +45,40 @@ def new_job_id() -> str:
     return f"job-{now_ns() // 1_000_000_000}-{uuid.uuid4().hex[:6]}"
 
 
+def _malloc_trim():
+    """glibc's ``malloc_trim`` (None elsewhere: musl, macOS)."""
+    name = ctypes.util.find_library("c")
+    try:
+        return getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+    except OSError:
+        return None
+
+
+_MALLOC_TRIM = _malloc_trim()
+
+
+def trim_heap() -> None:
+    """Give the free pages inside glibc's heaps (every thread's arena) back to the system.
+
+    Memory a job freed stays in the heaps of the threads that allocated it (the job's own thread,
+    Zenoh's), reusable but resident: the optimizer grew to a plateau over its first jobs, its live
+    memory flat (docs/BENCHMARKS.md, run-data).
+    """
+    if _MALLOC_TRIM is not None:
+        _MALLOC_TRIM(0)
+
+
 def release_job(job: Job) -> int:
     """Free a finished job's memory (its status stays); returns the unreachable objects collected.
 
     A job's objects are cyclic garbage once it ends, and only the interpreter's full collection frees
     them: rare in a long-lived process, so each job's tens of MB stayed (docs/BENCHMARKS.md, soak).
+    What was freed then goes back to the system (``trim_heap``).
     """
     job.release()
-    return gc.collect()
+    collected = gc.collect()
+    trim_heap()
+    return collected
 
 
 def plans_on_the_model(req: msg.JobSubmit, rig: RigConfig) -> bool:
@@ -192,7 +221,7 @@ class OptimizerService:
         try:
             run = RunFolder.create(self.run_root, spec, self.rig, target)
             if req.target_registration is not None:  # the target was cut from a full-body scan
-                (run.path / "registration.json").write_text(req.target_registration)
+                write_atomic(run.path / "registration.json", req.target_registration)
             return self._start(spec, target, run, resume=False)
         except (MannequinError, OSError) as exc:
             return self._refuse(f"cannot start the job: {exc}")
