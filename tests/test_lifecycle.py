@@ -21,6 +21,7 @@ def test_a_write_to_a_pipe_whose_reader_went_records_the_stop_and_does_not_raise
 
 
 def test_signals_only_record_the_first_reason_and_count_every_one():
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGHUP)}  # an earlier test's, maybe
     stop = OwnerStop().install()
     try:
         os.kill(os.getpid(), signal.SIGHUP)
@@ -28,4 +29,4 @@ def test_signals_only_record_the_first_reason_and_count_every_one():
     finally:
         stop.uninstall()
     assert stop.requested and stop.signals == 2 and stop.exit_code == 128 + signal.SIGHUP and stop.what() == "SIGHUP"
-    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler  # the previous handler is back
+    assert {sig: signal.getsignal(sig) for sig in before} == before  # the previous handlers are back

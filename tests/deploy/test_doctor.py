@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import re
 import subprocess
@@ -51,20 +52,23 @@ def _wait_for_clouds(rig, endpoint: str, n: int, timeout_s: float) -> None:
         sub.undeclare()
 
 
-def _hold_pressure(rig, endpoint: str, kpa: list[float], timeout_s: float) -> None:
-    """Ask the stack's bridge for ``kpa`` and wait until it measures at least half of it in every chamber set."""
+@contextlib.contextmanager
+def _holding_pressure(rig, endpoint: str, kpa: list[float], timeout_s: float):
+    """Hold ``kpa`` as a client would: from a session whose liveliness token owns the setpoint (the bridge
+    vents when its owner goes), once the bridge measures at least half of it in every chamber set."""
     import zenoh
 
     from shared import messages as m
     from shared.keys import Keys
-    from shared.session import make_zenoh_config, open_session, query_until_routed
+    from shared.session import ServiceSession, make_zenoh_config, query_until_routed
     from tests.support import wait_until
 
     keys = Keys(rig.name)
-    with open_session(make_zenoh_config(mode="client", connect=[endpoint], listen=[])) as z:
+    with ServiceSession("client-test", keys, make_zenoh_config(mode="client", connect=[endpoint], listen=[])) as ss:
+        z = ss.session
         sub = z.declare_subscriber(keys.bridge_state, zenoh.handlers.RingChannel(1))
-        r = query_until_routed(z, keys.bridge_setpoint, m.encode(m.SetpointRequest(pressure_kpa=kpa, source="test")),
-                               timeout_s=20)
+        req = m.SetpointRequest(pressure_kpa=kpa, source=ss.service)
+        r = query_until_routed(z, keys.bridge_setpoint, m.encode(req), timeout_s=20)
         assert r is not None and m.decode(r.ok.payload.to_bytes(), m.SetpointReply).accepted
 
         def there():
@@ -75,6 +79,7 @@ def _hold_pressure(rig, endpoint: str, kpa: list[float], timeout_s: float) -> No
             return all(p >= k / 2 for p, k in zip(measured, kpa) if k > 0)
         wait_until(there, timeout_s, f"the bridge to measure {kpa} kPa")
         sub.undeclare()
+        yield
 
 
 def _doctor(*args, timeout=120):
@@ -99,10 +104,10 @@ def test_every_check_passes_on_the_virtual_rig(tmp_path):
         cal = subprocess.run(mannequin("scanner-calibrate", "--rig", str(rig_path), "--connect", endpoint,
                                        "--frames", "1", "--timeout", "20"),
                              cwd=ROOT, capture_output=True, text=True, timeout=120)
-        _hold_pressure(rig, endpoint, [2.0, 2.0, 0.0, 0.0], 60)
-        held = subprocess.run(mannequin("scanner-calibrate", "--rig", str(rig_path), "--connect", endpoint,
-                                        "--frames", "1", "--timeout", "20"),
-                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        with _holding_pressure(rig, endpoint, [2.0, 2.0, 0.0, 0.0], 60):
+            held = subprocess.run(mannequin("scanner-calibrate", "--rig", str(rig_path), "--connect", endpoint,
+                                            "--frames", "1", "--timeout", "20"),
+                                  cwd=ROOT, capture_output=True, text=True, timeout=120)
     finally:
         stack.stop()
     assert held.returncode == 1 and held.stdout == "", held.stdout + held.stderr

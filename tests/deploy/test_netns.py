@@ -182,8 +182,8 @@ def _real_stack(netlab, tmp_path, *, acl: bool, job: bool = False) -> str:
                 commands[name] = cmd.output
         if job:  # optimizer in b → bridge in a → sim in a → scanner in b → optimizer; the operator in c
             run = Proc(where("monitor") + mannequin("run", "dev_01", "--rig", str(rig), "--connect", ep,
-                                                    *zenoh_args("monitor"), "--max-steps", "1", "--initial",
-                                                    "3,3,3,3", "--timeout", "300"), "run", tmp_path)
+                                                    *zenoh_args("monitor"), "--max-steps", "1", "--max-actuations", "2",
+                                                    "--initial", "3,3,3,3", "--timeout", "300"), "run", tmp_path)
             procs.append(run)
             assert run.popen.wait(360) == 0, run.output
             commands["run"] = run.output
