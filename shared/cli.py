@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import re
+import signal
 import sys
 
 # name: (module:function, one-line help). Keep in the order a user meets them.
@@ -191,7 +192,14 @@ def check_shared_options(argv: list[str]) -> str | None:
     return None
 
 
+# The signals every command answers (Ctrl-C, a stop, a hang-up). A process inherits its parent's signal
+# mask across exec: a parent that had them blocked (seen: a pytest worker after in-process library code)
+# would leave a command, a job's owner among them, deaf to every stop, so they are unblocked first.
+STOP_SIGNALS = {signal.SIGINT, signal.SIGTERM, signal.SIGHUP}
+
+
 def main(argv: list[str] | None = None) -> int:
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, STOP_SIGNALS)
     try:
         code = _main(argv)
         sys.stdout.flush()  # a pipe's block buffer goes out here, inside the handler below, not at exit

@@ -63,3 +63,20 @@ def test_vent_with_no_stack_says_no_bridge_is_up_without_waiting_for_its_deadlin
     out = run("vent", "--connect", f"tcp/127.0.0.1:{free_tcp_port()}", "--timeout", "60", timeout=40)
     assert out.returncode == 1, out.stdout + out.stderr
     assert "no bridge present" in out.stderr and "Traceback" not in out.stderr, out.stderr
+
+
+def test_a_command_started_with_the_stop_signals_blocked_still_stops_on_them(tmp_path):
+    """A signal mask survives exec: a parent that had SIGINT blocked left `mannequin target` deaf to Ctrl-C
+    (it ran to the end and wrote its files). Every command unblocks the signals it stops on."""
+    from tests.support import Proc
+
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    blocked = ["python3", "-c", "import os, signal, sys; signal.pthread_sigmask(signal.SIG_BLOCK, "
+               "{signal.SIGINT, signal.SIGTERM, signal.SIGHUP}); os.execv(sys.argv[1], sys.argv[1:])"]
+    proc = Proc(blocked + mannequin("router", "--listen", endpoint), "router", tmp_path)
+    try:
+        proc.wait_for(r"mannequin router: ready", 30)
+        proc.signal(signal.SIGINT)
+        assert proc.popen.wait(30) == 0, proc.output  # the router's Ctrl-C is a clean stop
+    finally:
+        proc.stop()
