@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import ctypes
-import ctypes.util
 import gc
 import sys
 import threading
@@ -46,10 +45,10 @@ def new_job_id() -> str:
 
 
 def _malloc_trim():
-    """glibc's ``malloc_trim`` (None elsewhere: musl, macOS)."""
-    name = ctypes.util.find_library("c")
+    """glibc's ``malloc_trim`` (None elsewhere: musl, macOS). Looked up in the process's own symbols:
+    ``ctypes.util.find_library`` would run ``ldconfig`` in a child process at every import."""
     try:
-        return getattr(ctypes.CDLL(name), "malloc_trim", None) if name else None
+        return getattr(ctypes.CDLL(None), "malloc_trim", None)
     except OSError:
         return None
 
@@ -62,7 +61,7 @@ def trim_heap() -> None:
 
     Memory a job freed stays in the heaps of the threads that allocated it (the job's own thread,
     Zenoh's), reusable but resident: the optimizer grew to a plateau over its first jobs, its live
-    memory flat (docs/BENCHMARKS.md, run-data).
+    memory flat (docs/BENCHMARKS.md, optimizer memory over 50 jobs).
     """
     if _MALLOC_TRIM is not None:
         _MALLOC_TRIM(0)

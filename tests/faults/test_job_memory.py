@@ -111,22 +111,48 @@ def test_reports_drawn_from_many_job_threads_share_one_set_of_fonts(rig, target,
 CHURN_MB = 80  # what the "job thread" allocates in small blocks and frees
 
 
+TRIM_CHILD = """
+import sys, threading
+from optimizer_service.service import trim_heap
+
+def rss_mb():
+    import os
+    with open("/proc/self/statm") as f:
+        return int(f.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 1e6
+
+held = []
+def churn():  # a job thread's small allocations, freed when it ends
+    held.extend(bytearray(2000) for _ in range(int(sys.argv[1]) * 500))
+    held.clear()
+t = threading.Thread(target=churn)
+t.start()
+t.join()
+freed = rss_mb()
+trim_heap()
+print(freed, rss_mb())
+"""
+
+
 @pytest.mark.skipif(not hasattr(ctypes.CDLL(ctypes.util.find_library("c")), "malloc_trim"),
                     reason="not glibc: no malloc_trim")
-def test_release_gives_the_freed_heap_back_to_the_system(rig, target, tmp_path):
-    """What a job freed stayed resident in glibc's heaps (the optimizer's plateau); release_job trims it."""
-    held = []
+def test_release_gives_the_freed_heap_back_to_the_system(rig, target, tmp_path, monkeypatch):
+    """What a job freed stayed resident in glibc's heaps (the optimizer's plateau); release_job trims it.
 
-    def churn():  # a job thread's small allocations, freed when it ends
-        held.extend(bytearray(2000) for _ in range(CHURN_MB * 500))
-        held.clear()
+    The heap's give-back is measured in a fresh process: in a test worker the heaps hold whatever
+    earlier tests left, and how much of it a trim returns depends on them."""
+    import subprocess
+    import sys
 
-    t = threading.Thread(target=churn)
-    t.start()
-    t.join()
-    rss_freed = _rss_mb()
+    import optimizer_service.service as service
+
+    out = subprocess.run([sys.executable, "-c", TRIM_CHILD, str(CHURN_MB)], capture_output=True, text=True,
+                         timeout=120, check=True).stdout
+    freed, trimmed = map(float, out.split())
+    assert trimmed < freed - CHURN_MB / 4, (freed, trimmed)  # without the trim: ~0 back
+    trims = []
+    monkeypatch.setattr(service, "trim_heap", lambda: trims.append(1))
     release_job(_job(rig, target, tmp_path, 1))
-    assert _rss_mb() < rss_freed - CHURN_MB / 4, (rss_freed, _rss_mb())  # without the trim: ~0 back
+    assert trims == [1]
 
 
 def _rss_mb() -> float:
