@@ -63,7 +63,11 @@ def test_ctrl_c_is_one_line_exit_130_and_leaves_no_target(tmp_path):
     from tests.support import Proc
 
     out = tmp_path / "t.ply"
-    proc = Proc(mannequin("target", "dev_04_full", "--out", str(out), "--picture"), "target", tmp_path)
+    # as from a terminal: SIGINT at its default, whatever this suite inherited (a suite started with `&` from
+    # a script has it ignored, and so would the command: the shell's rule for background jobs, kept)
+    at_default = ["python3", "-c", "import os, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                  "os.execv(sys.argv[1], sys.argv[1:])"]
+    proc = Proc(at_default + mannequin("target", "dev_04_full", "--out", str(out), "--picture"), "target", tmp_path)
     proc.wait_for(r"reading .*dev_04_full\.ply", 120)  # Open3D is loaded, the registration has begun
     proc.signal(signal.SIGINT)
     assert proc.popen.wait(60) == 130, proc.output
