@@ -8,7 +8,11 @@ them 16 MB every ``--oversize-every`` shots. Every ``--sample`` seconds each pro
 open files and threads go to samples.csv; at the end, summary.json has the least-squares slope per hour
 after ``--warmup`` minutes, and the Markdown table for docs/BENCHMARKS.md is printed.
 
-    nice -n 10 .venv/bin/python bench/soak.py --minutes 60 --out /tmp/soak
+``--spinners N`` keeps N processes spinning on the CPU at normal priority for the whole run (a busy lab
+PC); every event on ``*/events`` is tallied by service, kind and code (a fault is ``kind == "fault"``),
+and each job's result says whether it ended done and with the rig vented.
+
+    .venv/bin/python bench/soak.py --minutes 60 --spinners 2 --out /tmp/soak
 """
 
 from __future__ import annotations
@@ -16,6 +20,7 @@ from __future__ import annotations
 import argparse
 import csv
 import json
+import multiprocessing
 import os
 import signal
 import subprocess
@@ -99,6 +104,37 @@ class Fuzzer(threading.Thread):
                 self.counts["answered"] += 1
 
 
+class EventTally:
+    """Counts every Event on the rig's ``*/events`` keys by (service, kind, code); keeps the faults' texts."""
+
+    def __init__(self, session, keys: Keys):
+        self.counts: dict[str, int] = {}
+        self.faults: list[str] = []
+        self._lock = threading.Lock()
+        self._subs = [session.declare_subscriber(k, self._on)
+                      for k in (keys.bridge_events, keys.scanner_events, keys.optimizer_events)]
+
+    def _on(self, sample) -> None:
+        try:
+            ev = msg.decode(sample.payload.to_bytes(), msg.Event)
+        except msg.PayloadError:
+            return
+        with self._lock:
+            key = f"{ev.service}/{ev.kind}/{ev.code}"
+            self.counts[key] = self.counts.get(key, 0) + 1
+            if ev.kind == "fault":
+                self.faults.append(f"{ev.stamp_ns} {key}: {ev.message}")
+
+    def close(self) -> None:
+        for s in self._subs:
+            s.undeclare()
+
+
+def spin() -> None:
+    while True:
+        pass
+
+
 class Jobs(threading.Thread):
     """A short job every ``every_s``; a job still running then is left alone (the next one is skipped)."""
 
@@ -174,6 +210,7 @@ def main(argv=None) -> int:
     ap.add_argument("--job-every", type=float, default=180.0, help="seconds between job submissions")
     ap.add_argument("--fuzz-hz", type=float, default=2.0)
     ap.add_argument("--oversize-every", type=int, default=120, help="every n-th fuzz shot is 16 MB")
+    ap.add_argument("--spinners", type=int, default=0, help="processes kept spinning on the CPU throughout")
     ap.add_argument("--out", type=Path, default=Path("/tmp/mannequin-soak"))
     args = ap.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
@@ -187,8 +224,10 @@ def main(argv=None) -> int:
                            "--log-dir", str(logs)], cwd=ROOT, stdout=open(logs / "up.out", "w"),
                           stderr=subprocess.STDOUT, start_new_session=True)
     others: list[subprocess.Popen] = []
+    spinners: list[multiprocessing.Process] = []
     stop = threading.Event()
     session = None
+    tally = None
     try:
         session = open_session(make_zenoh_config(ZenohConfig(connect=[endpoint])))
         deadline = time.monotonic() + 300
@@ -196,6 +235,10 @@ def main(argv=None) -> int:
             if time.monotonic() > deadline or up.poll() is not None:
                 raise SystemExit(f"the stack did not come up (see {logs})")
         print(f"soak: stack up on {endpoint}, rig {name}", flush=True)
+        tally = EventTally(session, keys)
+        for _ in range(args.spinners):
+            spinners.append(multiprocessing.Process(target=spin, daemon=True))
+            spinners[-1].start()
         for argv_, log in ((["monitor", "--refresh-hz", "1"], "monitor.out"), (["record", "/dev/null"], "record.out")):
             others.append(subprocess.Popen([PY, "-m", "shared.cli", *argv_, "--rig", str(rig_path), "--connect",
                                             endpoint], cwd=ROOT, stdout=open(logs / log, "w"),
@@ -229,14 +272,19 @@ def main(argv=None) -> int:
         stop.set()
         fuzzer.join(10)
         jobs.join(40)
-        states = {}
+        states, rests, not_done = {}, {"vented": 0, "not vented": 0}, []
         for run_dir in jobs.submitted:
             result = Path(run_dir) / "result.json"
-            state = json.loads(result.read_text())["state"] if result.exists() else "no result"
-            states[state] = states.get(state, 0) + 1
+            res = json.loads(result.read_text()) if result.exists() else {"state": "no result", "rest": ""}
+            states[res["state"]] = states.get(res["state"], 0) + 1
+            rests["vented" if str(res.get("rest", "")).startswith("vented") else "not vented"] += 1
+            if res["state"] != "done":
+                not_done.append(f"{run_dir}: {res['state']}: {res.get('reason', '')}")
         summary = {"minutes": args.minutes, "warmup_min": args.warmup, "sample_s": args.sample,
-                   "fuzz": fuzzer.counts, "jobs": {"submitted": len(jobs.submitted), "states": states,
-                                                   "refused": jobs.refused[-5:]},
+                   "spinners": args.spinners, "fuzz": fuzzer.counts,
+                   "jobs": {"submitted": len(jobs.submitted), "states": states, "rest": rests,
+                            "not_done": not_done, "refused": jobs.refused[-5:]},
+                   "events": dict(sorted(tally.counts.items())), "faults": tally.faults,
                    "load_avg_end": os.getloadavg(), "cpus": os.cpu_count(),
                    "processes": slopes(rows, args.warmup * 60)}
         (args.out / "summary.json").write_text(json.dumps(summary, indent=1))
@@ -250,6 +298,10 @@ def main(argv=None) -> int:
         return 0
     finally:
         stop.set()
+        for sp in spinners:
+            sp.terminate()
+        if tally is not None:
+            tally.close()
         for p in others:
             if p.poll() is None:
                 os.killpg(p.pid, signal.SIGINT)

@@ -180,7 +180,7 @@ class ReplaySource:
             raise SourceError(f"replay: no PLY/PCD/OBJ files in {self.cfg.replay_path}")
 
     def frames(self, stop: threading.Event) -> Iterator[RawFrame]:
-        ticker = _Ticker(self.cfg.rate_hz)
+        ticker = self.ticker = _Ticker(self.cfg.rate_hz)  # the service reads its skipped ticks
         bad: set[Path] = set()
         while True:
             good = 0

@@ -24,6 +24,9 @@ def test_fresh_clone_sets_itself_up_and_passes(tmp_path):
     subprocess.run(["git", "clone", "-q", str(ROOT), str(clone)], check=True, timeout=CLONE_TIMEOUT_S)
     env = {k: v for k, v in os.environ.items() if not k.startswith(("VIRTUAL_ENV", "PYTHONPATH"))}
     env["MANNEQUIN_VENV"] = str(tmp_path / "venv")
+    # pip's byte-compiling of every installed package is a third of the set-up's CPU (59 -> 40 s measured)
+    # and not what is tested here: the modules the run imports are compiled as they are imported
+    env["PIP_NO_COMPILE"] = "1"
     env["PATH"] = os.pathsep.join(p for p in env.get("PATH", "").split(os.pathsep) if ".venv" not in p)
     # -n 0: three small files gain nothing from workers (the CI run itself shows the workers set up)
     out = subprocess.run(["./run", "test", "-q", "-n", "0", "-p", "no:cacheprovider", "tests/test_cli.py",

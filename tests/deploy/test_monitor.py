@@ -110,8 +110,10 @@ def test_stale_state_and_a_finished_job(tmp_path):
 
 
 def test_monitor_live_snapshot(router, tmp_path):
-    mon = Proc(mannequin("monitor", "--connect", router, "--mode", "client", "--snapshot-after", "3",
-                         "--foxglove", "0"), "monitor", tmp_path)
+    # the snapshot is taken once a state and a frame have arrived (60 s is only the longest it may wait):
+    # after a fixed 3 s it missed the stream when the subscriber's route took longer under load
+    mon = Proc(mannequin("monitor", "--connect", router, "--mode", "client", "--snapshot-after", "60",
+                         "--snapshot-when-streaming", "--foxglove", "0"), "monitor", tmp_path)
     try:
         _publish_until_exit(mon, router)
     finally:
@@ -126,15 +128,18 @@ def _publish_until_exit(mon: Proc, router: str) -> None:
     conf = make_zenoh_config(mode="client", connect=[router], listen=[])
     with open_session(conf) as s:
         pub = s.declare_publisher(KEYS.bridge_state)
+        clouds = s.declare_publisher(KEYS.scanner_cloud)
         token = s.liveliness().declare_token(KEYS.health("bridge"))
         wait_until(lambda: pub.matching_status, 20, "the monitor's subscriber")
         i = 0
         while mon.popen.poll() is None:  # publish until the snapshot is taken
             pub.put(m.encode(_state(i, [3.5, 2.0, 1.0, 0.0], mode="inactive")))
+            clouds.put(m.encode(_cloud(i)))
             i += 1
             try:
                 mon.popen.wait(0.05)  # paces the stream; ends when the monitor has printed and exited
             except subprocess.TimeoutExpired:
                 pass
         token.undeclare()
+        clouds.undeclare()
         pub.undeclare()

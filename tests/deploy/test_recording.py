@@ -5,7 +5,6 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import pytest
 import zenoh
 
 from deploy.recording import LIVELINESS_ENCODING, MESSAGE_ENCODING, read_records
@@ -15,7 +14,7 @@ from shared.session import ServiceSession, make_zenoh_config
 from tests.support import Proc, mannequin, wait_until
 
 KEYS = Keys("sim")
-GAP_S = 0.04
+GAP_S = 0.1  # long enough that a receiver's scheduling jitter (tens of ms under load) is small beside it
 
 
 def stream(n_states: int = 12) -> list[tuple[str, bytes, str]]:
@@ -105,7 +104,10 @@ def test_record_then_replay_round_trip(router, tmp_path):
     span1 = (got1[-1][2] - got1[0][2]) / 1e9
     span2 = (got2[-1][2] - got2[0][2]) / 1e9
     assert span1 >= GAP_S * (len(sent) - 1) * 0.9
-    assert span2 == pytest.approx(span1 / 2, rel=0.3), (span1, span2)
+    # at --speed 2 the replay keeps half the recorded gaps: it is never early (a first message received
+    # late shortens the span by that delay, hence 0.8), and it is clearly faster than at speed 1 (a loaded
+    # machine only makes it later: 0.75 of span1 leaves it 50 % of lateness before a speed-1 replay)
+    assert 0.8 * span1 / 2 <= span2 <= 0.75 * span1, (span1, span2)
 
 
 def test_recorder_stops_cleanly_on_sigterm_with_a_valid_file(router, tmp_path):

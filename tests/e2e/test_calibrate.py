@@ -135,7 +135,8 @@ def test_the_next_job_plans_on_the_calibration_and_refits_it_after(stack, client
     before = calibration_path(model_rig).read_bytes()
     p = Progress(client, keys)
     try:
-        reply = submit(client, keys, solver=None)
+        # two actuations are data enough for a refit (what is tested here); the default's convergence is test_end_to_end's
+        reply = submit(client, keys, solver=None, options={"max_actuations": 2})
         assert reply.ok, reply.reason
         res = wait_until(lambda: p.result(reply.job.job_id), 400, "the job's result")
     finally:

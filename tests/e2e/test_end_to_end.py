@@ -87,7 +87,7 @@ def test_the_distributed_rig_reaches_what_the_in_process_solve_reaches(stack, fi
 
 
 def test_scanner_restart_pauses_the_job_which_then_continues(stack, client, keys, progress):
-    reply = submit(client, keys, max_steps=1, initial_kpa=OPEN)
+    reply = submit(client, keys, max_steps=1, initial_kpa=OPEN, options={"max_actuations": 4})
     assert reply.ok, reply.reason
     job_id = reply.job.job_id
     wait_until(lambda: progress.actuations(job_id) >= 2, 200, "two actuations")

@@ -69,6 +69,26 @@ def rate_of(frames: list[dict]) -> float:
     return (len(frames) - 1) / (frames[-1]["mono"] - frames[0]["mono"])
 
 
+def assert_paced(session, keys, sub: Proc, n: int = 10) -> list[dict]:
+    """The stream keeps its rate's clock over the next ``n`` frames at ``sub``; returns those frames.
+
+    What a loaded machine cannot change: frames come no faster than ``rate_hz``, and every tick of the
+    rate is accounted for, published or counted as a drop (a tick the source skipped when late, a frame
+    the processing had no time for) or as unwatched. How many of the ticks become frames on a busy
+    2-core machine is a figure for bench/scanner.py, not a pass condition."""
+    first = client.status(session, keys)
+    seen = len(frames_of(sub))
+    wait_until(lambda: len(frames_of(sub)) >= seen + n, 60, f"{n} more clouds at the subscriber")
+    last = client.status(session, keys)
+    frames = frames_of(sub)[seen:]
+    assert rate_of(frames) <= RATE_HZ * 1.25, frames
+    ticks = sum(last.info[c] - first.info[c] for c in ("published", "drops", "idle_ticks", "unwatched"))
+    window_s = (last.stamp_ns - first.stamp_ns) / 1e9  # the service's clock when it read its counters
+    # a frame in the processing at either end, and the skip count updated at the next frame: 3 ticks
+    assert ticks == pytest.approx(RATE_HZ * window_s, abs=3), (first.info, last.info, window_s)
+    return frames
+
+
 def start(args, name, tmp_path, ready):
     p = Proc(args, name, tmp_path)
     p.wait_for(ready, 40)
@@ -104,13 +124,11 @@ def test_virtual_source_end_to_end(router, session, tmp_path):
         sub = start([PYTHON, "-m", "tests.scanner.cloud_sub", router, "--rig", RIG], "cloud_sub", tmp_path,
                     "cloud-sub ready")
         procs.append(sub)
-        wait_until(lambda: len(frames_of(sub)) >= 12, 30, "12 clouds at the subscriber")
+        wait_until(lambda: len(frames_of(sub)) >= 2, 30, "clouds at the subscriber")
+        frames = assert_paced(session, keys, sub)
         # the garbage surfaces were rejected with a reason naming the message, and did not stop the service
         bad = events.find("bad_surface")
         assert bad and "SimSurface" in bad[0].message and bad[0].kind == "rejected"
-
-        frames = frames_of(sub)[-10:]
-        assert rate_of(frames) == pytest.approx(RATE_HZ, rel=0.25)
         zmean = expected_zmean(rig)
         for f in frames:
             assert f["frame_id"] == "mannequin" and f["source"] == "virtual" and f["normals"]
@@ -120,7 +138,7 @@ def test_virtual_source_end_to_end(router, session, tmp_path):
         assert seqs == sorted(seqs)
         st = client.status(session, keys).info
         assert st["state"] == "running" and st["published"] >= 12
-        assert st["rate_achieved_hz"] == pytest.approx(RATE_HZ, rel=0.25)
+        assert 0 < st["rate_achieved_hz"] <= RATE_HZ * 1.25
         assert {"drops", "frames", "last_error", "description"} <= set(st)
         assert scanner.stop() == 0, scanner.output
     finally:
@@ -210,9 +228,8 @@ def test_replay_source_end_to_end_skips_a_corrupt_file(router, session, tmp_path
         scanner = start(mannequin("scanner", "--rig", str(rig_path), "--connect", router), "scanner", tmp_path,
                         r"mannequin scanner: ready")
         procs.append(scanner)
-        wait_until(lambda: len(frames_of(sub)) >= 10, 30, "10 replayed clouds")
-        frames = frames_of(sub)[-9:]
-        assert rate_of(frames) == pytest.approx(RATE_HZ, rel=0.25)
+        wait_until(lambda: len(frames_of(sub)) >= 1, 30, "replayed clouds")
+        frames = assert_paced(session, keys, sub, 9)
         assert all(f["source"] == "replay" and f["frame_id"] == "mannequin" and f["normals"] for f in frames)
         # the three good files come round in order (seq counts acquired frames): recognise each frame's
         # file by its mean depth, 5 mm apart, as processed here from the same file
@@ -278,10 +295,8 @@ def test_a_stalled_subscriber_does_not_slow_the_stream(router, session, tmp_path
         procs.append(scanner)
         wait_until(lambda: len(frames_of(slow)) >= 3 and len(frames_of(fast)) >= 3, 30, "clouds at both")
         slow.signal(signal.SIGSTOP)  # a consumer that stops reading altogether
-        n_fast = len(frames_of(fast))
-        stopped_at = time.monotonic()
-        wait_until(lambda: len(frames_of(fast)) >= n_fast + 15, 20, "15 more clouds at the fast subscriber")
-        assert time.monotonic() - stopped_at < 15 / RATE_HZ * 1.4  # the stream kept its rate
+        during = assert_paced(session, keys, fast, 15)  # the stream kept its clock: no tick waited for it
+        assert [f["seq"] for f in during] == sorted(f["seq"] for f in during)
         assert client.status(session, keys).info["state"] == "running"
         slow.signal(signal.SIGCONT)
         # the slow one is soon back on fresh frames: nothing piled up for it
