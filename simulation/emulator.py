@@ -26,6 +26,11 @@ from .pneumatics import ATM_KPA, PneumaticParams, Pneumatics
 FIRMWARE_VERSION = (0, 3, 1)
 DEFAULT_WATCHDOG_MS = 250
 MAX_CATCH_UP_S = 0.05  # wall seconds of simulated time run at once after the emulator thread was late
+# With the motors stopped the thread sleeps until the firmware next has something to send (a report, the
+# watchdog's deadline) or the host writes, at most this long: a wake-up per physics step (500 per second)
+# cost a stack at rest ~12 % of a core. The physics still runs in its fixed steps, in a batch at each
+# wake-up; with a motor running every step gets its own wake-up.
+MAX_SLEEP_S = 0.02
 
 
 def pneumatic_params(cfg: EmulatorConfig) -> PneumaticParams:
@@ -134,6 +139,13 @@ class Firmware:
         end_us = self.time_us + int(round(dt_s * 1e6))
         while self.time_us + step_us <= end_us:
             self._tick(step_us)
+
+    def due_in_s(self) -> float:
+        """Simulated seconds until the firmware next sends on its own: the next report, or the watchdog's trip."""
+        due_us = self._next_report_us - self.time_us
+        if self._armed and not self.watchdog_tripped:
+            due_us = min(due_us, self._last_feed_us + self.watchdog_ms * 1000 - self.time_us)
+        return max(due_us, 0) * 1e-6
 
     def _tick(self, step_us: int) -> None:
         if self._armed and not self.watchdog_tripped and self.time_us - self._last_feed_us > self.watchdog_ms * 1000:
@@ -258,35 +270,48 @@ class Emulator:
         while not self._stop.is_set():
             with self._lock:
                 master = self._master
+                # motors running: every physics step in its own wake-up, as the closed loop was tuned on
+                moving = bool(np.any(self.firmware.duty != 0.0))
+                sleep_s = step_s / self.time_scale if moving else \
+                    min(max(self.firmware.due_in_s(), step_s) / self.time_scale, MAX_SLEEP_S)
+            r = []
             if master is not None:
                 try:
-                    r, _, _ = select.select([master], [], [], step_s / self.time_scale)
+                    r, _, _ = select.select([master], [], [], sleep_s)
                 except (OSError, ValueError):  # closed under us by close_port()
                     r = []
-                if r:
-                    self._read(master)
             else:
                 self._stop.wait(0.01)
-            now = time.monotonic()
+            if r:
+                if not moving:  # after a long sleep the physics first catches up: the command acts from now on
+                    sim0_us = self._advance(wall0, sim0_us)
+                self._read(master)
+            sim0_us = self._advance(wall0, sim0_us)
             with self._lock:
-                fw = self.firmware
-                target_us = sim0_us + int((now - wall0) * self.time_scale * 1e6)
-                if self._silent_until is not None and now >= self._silent_until:
-                    self._silent_until = None
-                fw.silent = self._silent_until is not None
-                lag_s = (target_us - fw.time_us) * 1e-6
-                cap_s = MAX_CATCH_UP_S * self.time_scale
-                if lag_s > cap_s:
-                    # starved of CPU (a real MCU never is): the world pauses instead of running the
-                    # missed time at once on the commands that waited in the pty. Catching up would
-                    # trip the firmware watchdog on a host that did send in time.
-                    sim0_us -= int((lag_s - cap_s) * 1e6)
-                    self.starved_s += (lag_s - cap_s) / self.time_scale
-                    lag_s = cap_s
-                fw.advance(max(lag_s, 0.0))
-                out = fw.take_output()
+                out = self.firmware.take_output()
                 if out and self._master is not None:
                     self._write(self._corrupt(out))
+
+    def _advance(self, wall0: float, sim0_us: int) -> int:
+        """Run the firmware's time up to the wall clock; returns the (possibly shifted) time origin."""
+        now = time.monotonic()
+        with self._lock:
+            fw = self.firmware
+            target_us = sim0_us + int((now - wall0) * self.time_scale * 1e6)
+            if self._silent_until is not None and now >= self._silent_until:
+                self._silent_until = None
+            fw.silent = self._silent_until is not None
+            lag_s = (target_us - fw.time_us) * 1e-6
+            cap_s = MAX_CATCH_UP_S * self.time_scale
+            if lag_s > cap_s:
+                # starved of CPU (a real MCU never is): the world pauses instead of running the
+                # missed time at once on the commands that waited in the pty. Catching up would
+                # trip the firmware watchdog on a host that did send in time.
+                sim0_us -= int((lag_s - cap_s) * 1e6)
+                self.starved_s += (lag_s - cap_s) / self.time_scale
+                lag_s = cap_s
+            fw.advance(max(lag_s, 0.0))
+        return sim0_us
 
     def _read(self, master: int) -> None:
         try:

@@ -210,6 +210,10 @@ class OpenPneuBoard:
     true_pressures_kpa = Firmware.true_pressures_kpa
     inject_overpressure = Firmware.inject_overpressure
 
+    def due_in_s(self) -> float:
+        """The board sends only in answer to a line: nothing of its own is ever due."""
+        return float("inf")
+
     def _tick(self, step_us: int) -> None:
         dt = step_us * 1e-6
         true = self.plant.pressure_kpa
