@@ -21,7 +21,7 @@ from rich.console import Console
 from rich.table import Table
 
 from shared import messages as msg
-from shared.cli import count, number
+from shared.cli import console as make_console, count, number
 from shared.config import RigConfig, load_rig
 from shared.errors import MannequinError, PayloadError, ServiceUnavailable
 from shared.keys import Keys
@@ -89,12 +89,61 @@ def progress_row(p: msg.JobProgress) -> list[str]:
             " ".join(f"{x:5.2f}" for x in p.a_kpa)]
 
 
-def result_table(res: msg.JobResult, rig: RigConfig) -> Table:
+PROGRESS_LEGEND = ("one row per actuation of the rig; D: the mean squared distance to the target the solver "
+                   "lowers (mm²); mean, max: the skin's distance to the target")
+# pressures within this of zero count as the rig at zero pressure (every solver's start, unless --initial)
+ZERO_KPA = 1e-6
+
+
+def _at_zero(a_kpa) -> bool:
+    return bool(a_kpa) and all(abs(x) <= ZERO_KPA for x in a_kpa)
+
+
+def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress]) -> list[str]:
+    """What the job changed, in plain sentences, from its result and the actuations this client saw.
+
+    The error at zero pressure (the actuation that measured the rig there) beside the error at the end, and
+    the change; when the job ended done where it started, at zero pressure, a sentence saying that zero is
+    already the closest this pose allows, and what to try instead.
+    """
+    lines: list[str] = []
+    zero = next((r for r in records if _at_zero(r.a_kpa)), None)
+    if res.mean_err_mm is None:
+        return ["nothing was measured: no error to report"]
+    if zero is None:
+        first = records[0].a_kpa if records else None
+        lines.append("zero pressure was not measured by this job" + (
+            f" (its first actuation was at {', '.join(f'{x:.2f}' for x in first)} kPa)" if first else "")
+            + f"; at the end: mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm")
+    else:
+        change = res.mean_err_mm - zero.mean_err_mm
+        share = f", {change / zero.mean_err_mm * 100:+.0f} %" if zero.mean_err_mm > 0 else ""
+        lines.append(f"at zero pressure: mean {zero.mean_err_mm:.2f} mm, max {zero.max_err_mm:.1f} mm; at the end: "
+                     f"mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm (change of the mean "
+                     f"{change:+.2f} mm{share})")
+    if res.state == "done" and zero is not None and _at_zero(res.a_opt_kpa):
+        if res.pose_mode == "free":
+            instead = ("try another body, or `mannequin reach TARGET` to see where the error lies (beyond full "
+                       "inflation, off the core, inside it)")
+        else:
+            instead = (f"try `--pose-mode free` (the {res.pose_mode} pose kept the target"
+                       f"{' at its bound' if res.pose_bound_hit else ' near where it was given'}), another body, "
+                       "or `mannequin reach TARGET` to see where the error lies")
+        lines.append("zero pressure is already the closest this pose allows: no pressure the job tried or predicted "
+                     f"brought the skin nearer to the target; {instead}")
+    return lines
+
+
+def result_table(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = ()) -> Table:
+    """The job's summary: what it found, the error at zero pressure and at the end, and the rig's state now."""
     t = Table(title=f"job {res.job_id}: {res.state}", show_header=False)
-    rows = [("solver", res.solver), ("actuations", str(res.actuations)),
-            ("steps (Broyden)", f"{res.steps} ({res.broyden_steps})")]
+    steps = f"{res.steps}" + (f" ({res.broyden_steps} of them without new probes)" if res.broyden_steps else "")
+    rows = [("solver", res.solver), ("actuations", str(res.actuations)), ("descent steps", steps)]
     if res.a_opt_kpa:
-        rows.append(("pressures kPa", ", ".join(f"{n} {x:.2f}" for n, x in zip(rig.chamber_names, res.a_opt_kpa))))
+        # every job ends with the rig brought to rest: these are what was found, not what the rig holds
+        label = "best pressures found" if res.state == "done" else f"best pressures before it {res.state}"
+        rows.append((f"{label}, kPa", ", ".join(f"{n} {x:.2f}" for n, x in zip(rig.chamber_names, res.a_opt_kpa))))
+    rows.append(("the rig now", res.rest or "not reported by the optimizer (`mannequin status` shows the bridge)"))
     if res.mean_err_mm is not None:
         rows += [("mean / max error", f"{res.mean_err_mm:.2f} / {res.max_err_mm:.1f} mm (pose {res.pose_mode}"
                                       f"{', bound hit' if res.pose_bound_hit else ''})"),
@@ -104,7 +153,8 @@ def result_table(res: msg.JobResult, rig: RigConfig) -> Table:
                                            f"{res.mean_err_mm:.2f} mm"))
     rows += [("wall time", f"{res.wall_s:.0f} s"), ("run folder", res.run_dir)]
     if res.reason:
-        rows.append(("note", res.reason))
+        rows.append(("why it stopped", res.reason))
+    rows += [("", line) for line in outcome_lines(res, list(records))]
     for k, v in rows:
         t.add_row(k, v)
     return t
@@ -148,14 +198,16 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
     sub = updates if updates is not None else session.declare_subscriber(keys.optimizer_progress)
     presence = session.liveliness().declare_subscriber(keys.health("optimizer"))  # a crash mid-job ends the wait
     header = ["act", "step", "kind", "D", "mean mm", "max mm", "pressures kPa (" + ", ".join(rig.chamber_names) + ")"]
+    console.print(PROGRESS_LEGEND)
     console.print("  ".join(header), style="bold")
+    records: list[msg.JobProgress] = []  # the actuations seen: the summary's error at zero pressure
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     cancel_by = None  # when the cancelled job must have ended, else the bridge is asked to vent
     vented = False
     ask_at = time.monotonic()  # the status is asked at once: the job may have ended before `sub` was routed
 
     def ended(res: msg.JobResult) -> msg.JobResult:
-        console.print(result_table(res, rig))
+        console.print(result_table(res, rig, records))
         return res
 
     try:
@@ -212,6 +264,7 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
                 continue
             if isinstance(update, msg.JobResult):
                 return ended(update)
+            records.append(update)
             extra = on_progress(update) if on_progress is not None else ""
             console.print("  ".join(progress_row(update)) + (f"  {extra}" if extra else ""))
     finally:
@@ -239,7 +292,7 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
     From the submit on, this client owns the job: SIGINT, SIGTERM, SIGHUP or its output closed cancel
     it and the exit status says which (``OwnerStop.exit_code``: 130, 143, 129, 141).
     """
-    console = Console()
+    console = make_console()
     try:
         rig = load_rig(args.rig)
         if precheck is not None:

@@ -1,0 +1,67 @@
+"""What ``mannequin run`` says at the end of a job (issue 29.3): the error at zero pressure beside the error
+at the end, a plain sentence when zero pressure is already the best the pose allows, the rig's state after
+a cancel. Pure functions over the job's result and the progress messages a client saw: no stack."""
+
+from __future__ import annotations
+
+import msgspec
+from rich.console import Console
+
+from optimizer_service.client import outcome_lines, result_table
+from shared import messages as msg
+from shared.config import load_rig
+
+
+def _progress(n: int, a_kpa, mean: float) -> msg.JobProgress:
+    return msg.JobProgress(job_id="j1", stamp_ns=n, actuation=n, step=0, kind="base", a_kpa=list(a_kpa), D=mean ** 2,
+                           mean_err_mm=mean, max_err_mm=3 * mean)
+
+
+def _result(**kw) -> msg.JobResult:
+    base = dict(job_id="j1", state="done", solver="model", actuations=3, steps=2, a_opt_kpa=[2.0, 2.0, 0.0, 0.0],
+                pose_mode="bounded", mean_err_mm=6.74, max_err_mm=20.1, mean_err_given_frame_mm=6.9,
+                max_err_given_frame_mm=21.0, wall_s=59.0, reason="converged", run_dir="/data/runs/j1",
+                rest="vented (vent requested; measured [0.01, 0.0, 0.02, 0.0] kPa)")
+    return msg.JobResult(**(base | kw))
+
+
+def _text(table) -> str:
+    c = Console(width=300, record=True, file=open("/dev/null", "w"))
+    c.print(table)
+    return c.export_text()
+
+
+def test_the_zero_pressure_error_and_the_change_are_printed():
+    records = [_progress(1, [0, 0, 0, 0], 8.30), _progress(2, [2, 2, 0, 0], 7.0), _progress(3, [2, 2, 0, 0], 6.74)]
+    lines = outcome_lines(_result(), records)
+    assert lines[0] == ("at zero pressure: mean 8.30 mm, max 24.9 mm; at the end: mean 6.74 mm, max 20.1 mm "
+                        "(change of the mean -1.56 mm, -19 %)"), lines
+    assert len(lines) == 1  # the job moved off zero: no "rest is the best" sentence
+    assert "at zero pressure: mean 8.30 mm" in _text(result_table(_result(), load_rig(), records))
+
+
+def test_rest_already_the_best_says_so_and_what_to_try():
+    """dev_02 on the default bounded pose: done after 1 actuation at zero, the error unchanged; the user
+    saw only "predicted gain 0 mm² below the noise floor"."""
+    res = _result(actuations=1, steps=0, a_opt_kpa=[0.0] * 4, mean_err_mm=8.34, max_err_mm=25.0,
+                  reason="predicted gain 0 mm² below the noise floor 7.56 mm²")
+    lines = outcome_lines(res, [_progress(1, [0, 0, 0, 0], 8.34)])
+    assert "change of the mean +0.00 mm" in lines[0], lines
+    assert lines[1].startswith("zero pressure is already the closest this pose allows"), lines
+    assert "--pose-mode free" in lines[1] and "another body" in lines[1]
+    free = outcome_lines(msgspec.structs.replace(res, pose_mode="free"), [_progress(1, [0, 0, 0, 0], 8.34)])
+    assert "--pose-mode free" not in free[1] and "another body" in free[1], free
+
+
+def test_a_job_that_never_measured_zero_says_so():
+    lines = outcome_lines(_result(), [_progress(1, [3, 1, 0, 0], 7.5), _progress(2, [2, 2, 0, 0], 6.74)])
+    assert lines == ["zero pressure was not measured by this job (its first actuation was at 3.00, 1.00, 0.00, "
+                     "0.00 kPa); at the end: mean 6.74 mm, max 20.1 mm"], lines
+
+
+def test_a_cancelled_job_shows_the_rig_vented_not_its_last_pressures_as_held():
+    res = _result(state="cancelled", reason="cancelled by the client")
+    text = _text(result_table(res, load_rig(), [_progress(1, [0, 0, 0, 0], 8.3), _progress(2, [2, 2, 0, 0], 6.74)]))
+    assert "best pressures before it cancelled, kPa" in text, text
+    assert "the rig now" in text and "vented (vent requested" in text, text
+    assert "pressures kPa " not in text  # the old row read as if the rig still held them
