@@ -25,7 +25,7 @@ from rich.table import Table
 
 from shared import messages as msg
 from shared.cli import count, number, unwritable
-from shared.config import DEFAULT_RIG, load_rig
+from shared.config import DEFAULT_RIG, RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.lifecycle import OwnerStop
@@ -45,7 +45,7 @@ DEMO_ACTUATIONS = 10
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin demo", description=__doc__)
     p.add_argument("--target", default=DEMO_TARGET, help="bundled body name or a mesh path")
-    p.add_argument("--rig", metavar="FILE", default=str(DEFAULT_RIG), help="rig config (a virtual rig)")
+    p.add_argument("--rig", metavar="FILE", default=str(DEFAULT_RIG), help=RIG_HELP + "; a virtual rig")
     p.add_argument("--solver", choices=SOLVERS, default=None, help="solver of the job (default: the rig's)")
     p.add_argument("--pose-mode", choices=["free", "bounded", "fixed"], default=DEMO_POSE,
                    help="target pose: fixed shows what the chambers do in the target's own frame")
@@ -187,11 +187,11 @@ def errors_table(zero_given: tuple[float, float] | None, first: msg.JobProgress 
 def main(argv: list[str] | None = None) -> int:
     from optimizer_service.client import follow, plain_reason, request
     from optimizer_service.targets import load_target
-    from shared.cli import check_shared_options
+    from shared.cli import check_shared_options, console as make_console
 
     prog = "mannequin demo"
     args = build_parser().parse_args(argv)
-    console = Console()
+    console = make_console()
     t0 = time.monotonic()
     log_path = None
     try:
@@ -218,7 +218,10 @@ def main(argv: list[str] | None = None) -> int:
     log_path.parent.mkdir(parents=True, exist_ok=True)
     log = open(log_path, "w")
 
-    console.rule("[bold]soft mannequin demo")
+    if console.is_terminal:
+        console.rule("[bold]soft mannequin demo")
+    else:  # piped: a title line, not a rule a thousand columns wide
+        console.print("soft mannequin demo")
     console.print(f"target body [bold]{loaded.path.stem}[/] ({len(target.vertices)} vertices), rig "
                   f"[bold]{rig.name}[/] with {rig.k} chambers ({', '.join(rig.chamber_names)}), solver "
                   f"{args.solver or rig.optimizer.solver}, pose {args.pose_mode}, at most {args.max_actuations} actuations")

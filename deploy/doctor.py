@@ -24,7 +24,8 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.config import RigConfig, load_rig
+from shared.cli import one_line_error
+from shared.config import RIG_HELP, RigConfig, load_rig
 from shared.errors import MannequinError
 
 MIN_PYTHON = (3, 11)
@@ -185,7 +186,7 @@ def check_tls(rig: RigConfig, args) -> Check:
 
 
 def check_disk(rig: RigConfig) -> Check:
-    run_dir = rig.resolve(rig.jobs.run_dir).resolve()
+    run_dir = rig.runs_dir(rig.jobs.run_dir)
     probe = run_dir
     while not probe.exists() and probe != probe.parent:
         probe = probe.parent
@@ -512,16 +513,14 @@ def run_checks(rig: RigConfig, rig_path: Path, args, out=print) -> list[Check]:
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 2 (argparse prints the whole usage)
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+    error = one_line_error  # one line, exit 2, also when main() is called without the dispatcher
 
 
 def build_parser() -> argparse.ArgumentParser:
     from shared.session import add_zenoh_arguments
 
     p = _Parser(prog="mannequin doctor", description=__doc__.split("\n\n")[0])
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--zero", action="store_true",
                    help="take the chambers' readings at atmosphere as the sensor offsets and write them into the rig file")
     p.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the device and the scanner (default 5)")

@@ -33,13 +33,13 @@ from typing import IO, Iterable, Sequence
 import zenoh
 
 from shared.cli import count, number, unwritable
-from shared.config import DEFAULT_RIG, RigConfig, load_rig
+from shared.config import DEFAULT_RIG, RIG_HELP, RigConfig, load_rig
 from shared.errors import ConfigError, MannequinError
 from shared.keys import Keys
 from shared.session import DEFAULT_ROUTER_ENDPOINT, ServiceSession, make_zenoh_config, open_session
-from shared.lifecycle import stop_on_signals
 
 VIRTUAL_SERVICES = ("sim", "bridge", "scanner", "optimizer")
+EXIT_INTERRUPTED = 128 + signal.SIGINT  # 130
 REAL_SERVICES = ("bridge", "scanner", "optimizer")
 
 
@@ -97,10 +97,20 @@ def default_services(rig: RigConfig, rig_path: str | Path, endpoint: str, *, onl
     specs = []
     for name in service_names(rig, only):
         own = plant_rig_path if (name == "sim" and plant_rig_path) else rig_path
-        argv = [python, "-m", "shared.cli", name, "--rig", str(own)]
+        # absolute: the children run in the project's folder, not where the rig file was named from
+        argv = [python, "-m", "shared.cli", name, "--rig", str(Path(own).expanduser().resolve())]
         argv += ["--zenoh-config", str(zenoh_config)] if zenoh_config else ["--connect", endpoint]
         specs.append(ServiceSpec(name=name, argv=tuple(argv)))
     return specs
+
+
+def rig_endpoint(rig: RigConfig) -> str:
+    """Where ``mannequin up``'s router listens: the rig file's ``[zenoh] connect`` (its first endpoint), which
+    ``status``, ``run`` and ``monitor`` connect to with the same file; the default router endpoint when the
+    rig names a Zenoh JSON5 file of its own (``[zenoh] config``: its endpoints may be another host's)."""
+    if not rig.zenoh.config and rig.zenoh.connect:
+        return rig.zenoh.connect[0]
+    return DEFAULT_ROUTER_ENDPOINT
 
 
 def load_stack_file(path: str | Path) -> list[ServiceSpec]:
@@ -195,7 +205,8 @@ class Stack:
         self.grace_s = grace_s
         self.log_max_bytes = log_max_bytes  # a log file beyond this becomes NAME.log.1 (0: no limit)
         self.cwd = Path(cwd) if cwd else Path(__file__).resolve().parent.parent
-        self.log_dir = Path(log_dir) if log_dir else Path(tempfile.gettempdir()) / "mannequin" / self.rig.name / "logs"
+        self.log_dir = (Path(log_dir).expanduser().resolve() if log_dir
+                        else Path(tempfile.gettempdir()) / "mannequin" / self.rig.name / "logs")
         self._out = _Output(out, max([len(n) for n in names] + [6]))
         self._states = {s.name: ServiceState(s) for s in self.specs}
         self._lock = threading.Condition()
@@ -467,15 +478,16 @@ def _signal_group(pid: int, sig: int) -> None:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin up", description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--only", metavar="SERVICES", help="comma-separated subset, e.g. sim,bridge")
     p.add_argument("--plant-rig", metavar="FILE", default=None,
                    help="the simulation runs this rig file (a plant that is not the model, e.g. "
                         "deploy/rigs/sim-mismatch.toml); the other services keep --rig")
     p.add_argument("--router", dest="router", action=argparse.BooleanOptionalAction, default=True,
                    help="run a Zenoh router in-process (--no-router: one already runs at --endpoint)")
-    p.add_argument("--endpoint", default=DEFAULT_ROUTER_ENDPOINT,
-                   help=f"router endpoint the services connect to (default {DEFAULT_ROUTER_ENDPOINT})")
+    p.add_argument("--endpoint", default=None,
+                   help="router endpoint the services connect to (default: the rig file's first [zenoh] connect "
+                        f"endpoint, {DEFAULT_ROUTER_ENDPOINT} in the bundled rigs)")
     p.add_argument("--router-config", metavar="FILE", help="Zenoh JSON5 config of the in-process router")
     p.add_argument("--zenoh-config", metavar="FILE",
                    help="Zenoh JSON5 config handed to every service instead of --connect ENDPOINT")
@@ -497,41 +509,55 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
+def stack_from_args(args: argparse.Namespace) -> Stack:
+    """The Stack ``mannequin up`` runs for its arguments, not started; ConfigError names a bad one."""
+    policy = RestartPolicy(backoff_initial_s=args.backoff, max_restarts=args.max_restarts,
+                           window_s=args.restart_window)
+    rig = load_rig(args.rig)
+    if args.plant_rig:
+        plant = load_rig(args.plant_rig)
+        if plant.name != rig.name or plant.k != rig.k:
+            raise ConfigError(f"--plant-rig {args.plant_rig}: rig {plant.name!r} with {plant.k} chambers, "
+                              f"but --rig is {rig.name!r} with {rig.k} (the plant must answer on the same keys)")
+    services = load_stack_file(args.stack) if args.stack else None
+    only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
+    if only and services is not None:
+        unknown = sorted(set(only) - {s.name for s in services})
+        if unknown:
+            raise ConfigError(f"--only: {', '.join(unknown)} not in {args.stack}")
+        services = [s for s in services if s.name in only]
+    return Stack(rig, rig_path=args.rig, only=only, endpoint=args.endpoint or rig_endpoint(rig), router=args.router,
+                 router_config_file=args.router_config, zenoh_config=args.zenoh_config, services=services,
+                 log_dir=args.log_dir, policy=policy, grace_s=args.grace,
+                 log_max_bytes=int(args.log_max_mb * 1e6), plant_rig_path=args.plant_rig)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     if args.log_dir and (why := unwritable(args.log_dir, folder=True)):
         print(f"mannequin up: --log-dir {args.log_dir}: {why}", file=sys.stderr)
         return 2
-    policy = RestartPolicy(backoff_initial_s=args.backoff, max_restarts=args.max_restarts,
-                           window_s=args.restart_window)
     try:
-        rig = load_rig(args.rig)
-        if args.plant_rig:
-            plant = load_rig(args.plant_rig)
-            if plant.name != rig.name or plant.k != rig.k:
-                raise ConfigError(f"--plant-rig {args.plant_rig}: rig {plant.name!r} with {plant.k} chambers, "
-                                  f"but --rig is {rig.name!r} with {rig.k} (the plant must answer on the same keys)")
-        services = load_stack_file(args.stack) if args.stack else None
-        only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
-        if only and services is not None:
-            unknown = sorted(set(only) - {s.name for s in services})
-            if unknown:
-                raise ConfigError(f"--only: {', '.join(unknown)} not in {args.stack}")
-            services = [s for s in services if s.name in only]
-        stack = Stack(rig, rig_path=args.rig, only=only, endpoint=args.endpoint, router=args.router,
-                      router_config_file=args.router_config, zenoh_config=args.zenoh_config, services=services,
-                      log_dir=args.log_dir, policy=policy, grace_s=args.grace,
-                      log_max_bytes=int(args.log_max_mb * 1e6), plant_rig_path=args.plant_rig)
+        stack = stack_from_args(args)
     except MannequinError as exc:  # --rig, --stack or --only: nothing started
         print(f"mannequin up: {exc}", file=sys.stderr)
         return 2
-    stop = stop_on_signals()
+    # Ctrl-C ends `up` with 130 as it ends demo and run (a shell's "interrupted"); SIGTERM, a service
+    # manager's stop, is a clean stop: 0
+    stop, received = threading.Event(), []
+
+    def on_signal(signum, _frame) -> None:
+        received.append(signum)
+        stop.set()
+
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, on_signal)
     try:
         stack.start()
     except MannequinError as exc:
         from .ports import clean_zenoh_error, explain_in_use
 
-        print(f"mannequin up: {explain_in_use(str(exc), [args.endpoint]) or clean_zenoh_error(str(exc))}",
+        print(f"mannequin up: {explain_in_use(str(exc), [stack.endpoint]) or clean_zenoh_error(str(exc))}",
               file=sys.stderr)
         return 1
     names = ", ".join(s.name for s in stack.specs)
@@ -550,4 +576,6 @@ def main(argv: list[str] | None = None) -> int:
     print("mannequin up: stopping", flush=True)
     stack.stop()
     print("mannequin up: stopped", flush=True)
-    return 1 if stack.failed_services else 0
+    if stack.failed_services:
+        return 1
+    return EXIT_INTERRUPTED if signal.SIGINT in received else 0

@@ -24,7 +24,7 @@ from rich.text import Text
 from deploy.recording import message_types
 from shared import messages as m
 from shared.cli import count, number
-from shared.config import RigConfig, load_rig
+from shared.config import RIG_HELP, RigConfig, load_rig
 from shared.errors import MannequinError, PayloadError
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
@@ -215,7 +215,7 @@ def render_text(model: MonitorModel, width: int = 110, now_s: float | None = Non
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin monitor", description=__doc__.split("\n\n")[0])
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--refresh-hz", type=number(0.1, 60.0), default=4.0, help="redraws per second, 0.1..60")
     p.add_argument("--snapshot-after", type=number(0.0, 3600.0), metavar="S",
                    help="no live view: print one plain-text snapshot after S seconds and exit")

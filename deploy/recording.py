@@ -33,7 +33,7 @@ from mcap.writer import CompressionType, Writer
 
 from shared import messages as m
 from shared.cli import count, number, unwritable
-from shared.config import load_rig
+from shared.config import RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.keys import PREFIX as KEY_PREFIX, Keys
 from shared.session import ServiceSession, add_zenoh_arguments, services_present, zenoh_config_from_args
@@ -186,7 +186,7 @@ def _record_parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="mannequin record", description=__doc__.split("\n\n")[0])
     p.add_argument("out", metavar="OUT.mcap", help="file to write (replaced if it exists)")
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--count", type=count(0), default=0,
                    help="stop after this many data messages, liveliness changes not counted (0: until Ctrl-C)")
     p.add_argument("--duration", type=number(0.0), default=0.0, help="stop after this many seconds (0: until Ctrl-C)")
@@ -263,7 +263,7 @@ def _replay_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin replay", description="Republish an MCAP recording with its "
                                                                      "original timing.")
     p.add_argument("recording", metavar="IN.mcap", help="a recording of mannequin record")
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml): its Zenoh settings "
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP + ": its Zenoh settings "
                                                  "(the keys are the recorded rig's)")
     p.add_argument("--speed", type=number(0.0, 1000.0), default=1.0,
                    help="time factor (2: twice as fast; 0: as fast as possible)")

@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.config import load_rig
+from shared.config import RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import (DEFAULT_ROUTER_ENDPOINT, ServiceSession, add_zenoh_arguments, open_session,
@@ -20,7 +20,7 @@ KNOWN_SERVICES = ("sim", "bridge", "scanner", "optimizer")
 
 def build_parser(prog: str = "mannequin status") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--timeout", type=_seconds, default=1.0, metavar="S",
                    help="seconds to wait for liveliness replies, 0.1..60")
     p.add_argument("--local-router", action="store_true",

@@ -9,7 +9,7 @@ import time
 import msgspec
 import zenoh
 
-from shared.config import load_rig
+from shared.config import RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import (ServiceAbsent, ServiceSession, add_zenoh_arguments, query_until_routed,
@@ -22,7 +22,7 @@ from .safety import VENT_TOL_KPA
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin bridge", description="The firmware bridge service: serial link, "
                                 "PID loop, safety supervisor and its Zenoh face.")
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--port", help="serial port or pyserial URL (default the rig's [serial] port)")
     p.add_argument("--rate-hz", type=float, help="control rate, 1..1000 Hz (default the rig's [control] rate_hz)")
     add_zenoh_arguments(p)
@@ -69,7 +69,7 @@ def build_vent_parser() -> argparse.ArgumentParser:
         description="Bring every chamber of the rig to atmosphere, from any bridge mode (a fault included), "
                     "cancel the running job so that it does not pressurise the rig again, and wait until "
                     "the bridge reports every chamber vented.")
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--reason", default="operator request", help="why, for the bridge's log (default: %(default)s)")
     p.add_argument("--timeout", type=float, default=30.0,
                    help="seconds to wait for the bridge to answer and the chambers to vent (default %(default)s)")

@@ -34,7 +34,7 @@ from typing import Callable
 import msgspec
 import numpy as np
 
-from shared.config import Calibration, RigConfig, calibration_path
+from shared.config import Calibration, RIG_HELP, RigConfig, calibration_path
 from shared.errors import MannequinError
 
 # prior 1-sigma (also the least-squares variable scale) and bounds, per parameter kind
@@ -913,7 +913,7 @@ def calibrate_parser():
                     "over Zenoh (mannequin up --rig FILE): each designed actuation is settled and scanned like a "
                     "job's, and the rig is vented at the end. Ctrl-C (SIGTERM, SIGHUP, the output closed) vents the "
                     "rig and leaves any existing calibration as it was (exit 128 + the signal: 130 for Ctrl-C).")
-    p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file (the model to calibrate, and its limits)")
+    p.add_argument("--rig", default=str(DEFAULT_RIG), help=RIG_HELP + ": the model to calibrate, and its limits")
     p.add_argument("--plant", default=None,
                    help="'zenoh' (the running rig, the default), 'sim' (in-process simulated rig, the default with "
                         "--plant-rig) or package.module:Class; none with only --from-runs")
@@ -972,7 +972,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mannequin calibrate: refused: {exc} ({untouched})", file=sys.stderr)
         return 2
     except (MannequinError, ValueError, OSError) as exc:
-        print(f"mannequin calibrate: error: {exc}", file=sys.stderr)
+        print(f"mannequin calibrate: {exc}", file=sys.stderr)
         return 2
     plant_name = ""
     # Ctrl-C, SIGTERM, SIGHUP or the output closed during the sequence: finish the wait, vent, exit 128 + n

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.config import DEFAULT_RIG, load_rig
+from shared.config import DEFAULT_RIG, RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.geometry import load_mesh
 from shared.cliargs import int_at_least, pressures, writable_folder
@@ -33,10 +33,10 @@ def solve_parser() -> argparse.ArgumentParser:
     p.add_argument("--plant-rig", metavar="FILE", default=None,
                    help="sim plant: take its physics, sensors and camera pose from this rig file (a plant that is "
                         "not the optimizer's model, e.g. deploy/rigs/sim-mismatch.toml)")
-    p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file (the optimizer's model and limits)")
+    p.add_argument("--rig", default=str(DEFAULT_RIG), help=RIG_HELP + ": the optimizer's model and limits")
     p.add_argument("--initial", type=pressures, metavar="KPA,KPA,...", default=None,
                    help="start pressures (default: all zero)")
-    p.add_argument("--max-steps", type=int_at_least(1), default=None, help="i_max (default: the rig's)")
+    p.add_argument("--max-steps", type=int_at_least(1), default=None, help="descent steps at most (default: the rig's [optimizer] max_steps)")
     p.add_argument("--max-actuations", type=int_at_least(1), default=None, help="actuation budget (default: none)")
     p.add_argument("--pose-mode", choices=["free", "bounded", "fixed"], default=None,
                    help="target pose (default: the rig's)")
@@ -49,7 +49,8 @@ def solve_parser() -> argparse.ArgumentParser:
                    help="first compute the best reachable error on the rig's model (mannequin reach) and report "
                         "the result beside it")
     p.add_argument("--out", type=Path, default=None,
-                   help="report folder (default: <rig run_dir>/solve-TARGET-SOLVER-TIME)")
+                   help="report folder (default: solve-TARGET-SOLVER-TIME in the rig's [optimizer] run_dir, else in "
+                        "~/.local/share/mannequin/runs)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the plant's noise")
     p.add_argument("--nodes", type=int_at_least(100), default=None,
                    help="sim plant: skin mesh resolution (default: the rig's)")
@@ -75,13 +76,18 @@ def solve_main(argv: list[str] | None = None) -> int:
                 parser.error(str(exc))
         if args.plant_rig and args.plant != "sim":
             parser.error("--plant-rig is for the sim plant (an outside plant brings its own physics)")
-        if args.out is not None and (why := writable_folder(args.out)):
-            parser.error(f"--out {args.out}: {why}")
+        # the report's folder is checked before the work: a solve takes minutes, its report one write
+        out_root = args.out.expanduser().resolve() if args.out is not None else rig.runs_dir(rig.optimizer.run_dir)
+        if why := writable_folder(out_root):
+            raise MannequinError(f"--out {args.out}: {why}" if args.out is not None else
+                                 f"report folders go to {out_root} ([optimizer] run_dir): {why}; give --out")
         loaded = load_target(args.target, rig, units=args.units, full_body=args.full_body)
+        solver_name = args.solver or rig.optimizer.solver
+        stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+        out = out_root if args.out is not None else out_root / f"solve-{loaded.name}-{solver_name}-{stamp}"
         for notice in loaded.notices:
             print(f"mannequin solve: {notice}", flush=True)
         mesh, target_name = loaded.mesh, loaded.name
-        solver_name = args.solver or rig.optimizer.solver
         # a target registered by its anatomy is in the body's own frame: fixed, unless asked otherwise
         pose_mode = default_pose_mode(loaded, args.pose_mode)
         solver, sampler = setup_solver(rig, mesh, solver=solver_name, pose_mode=pose_mode,
@@ -95,11 +101,9 @@ def solve_main(argv: list[str] | None = None) -> int:
                 options["plant_rig"] = load_rig(args.plant_rig)
         plant = load_plant(args.plant, rig, **options)
     except (MannequinError, ValueError, OSError) as exc:
-        print(f"mannequin solve: error: {exc}", file=sys.stderr)
+        print(f"mannequin solve: {exc}", file=sys.stderr)
         return 2
 
-    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
-    out = args.out or rig.resolve(rig.optimizer.run_dir) / f"solve-{target_name}-{solver_name}-{stamp}"
     stop = {"flag": False}
 
     def on_signal(signum, frame):  # finish the actuation under way, then write what we have
@@ -153,7 +157,7 @@ def solve_main(argv: list[str] | None = None) -> int:
                             limits_kpa=(rig.min_kpa(), rig.max_kpa()))
         registration = write_registration(out, loaded)  # the transform and the landmarks, beside result.json
     except OSError as exc:
-        print(f"mannequin solve: error: cannot write the report to {out}: {exc}", file=sys.stderr)
+        print(f"mannequin solve: cannot write the report to {out}: {exc}", file=sys.stderr)
         return 1
     a = ", ".join(f"{n} {x:.2f}" for n, x in zip(rig.chamber_names, res.a_opt_kpa))
     model = ""

@@ -22,7 +22,7 @@ from rich.table import Table
 
 from shared import messages as msg
 from shared.cli import console as make_console, count, number
-from shared.config import RigConfig, load_rig
+from shared.config import RIG_HELP, RigConfig, load_rig
 from shared.errors import MannequinError, PayloadError, ServiceUnavailable
 from shared.keys import Keys
 from shared.lifecycle import OwnerStop
@@ -276,7 +276,7 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
 def _parser(prog: str, what: str, metavar: str, description: str, what_help: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument(what, metavar=metavar, help=what_help)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--timeout", type=number(0.0, above=True, what="seconds"), default=None, metavar="S",
                    help="give up following the job after this many seconds (default: until its result)")
     add_zenoh_arguments(p)

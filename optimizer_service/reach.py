@@ -22,7 +22,7 @@ from typing import Callable
 import numpy as np
 
 from shared.cliargs import writable_folder
-from shared.config import DEFAULT_RIG, RigConfig, load_rig
+from shared.config import DEFAULT_RIG, RIG_HELP, RigConfig, load_rig
 from shared.errors import MannequinError
 from shared.files import write_atomic
 from shared.geometry import Mesh
@@ -229,6 +229,11 @@ def reach_figure(path: Path, res: ReachResult, rig: RigConfig, target_name: str)
 
 # ---- CLI --------------------------------------------------------------------------------------------
 
+# the zones of the remaining error, as reach's summary names them
+REACH_ZONES = (("beyond_full_inflation", "beyond the skin at full inflation"),
+               ("off_core_silhouette", "outside the core's outline (no chamber under it)"),
+               ("inside_core_at_rest", "inside the core at rest (the skin cannot go in)"))
+
 def reach_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mannequin reach",
@@ -236,7 +241,7 @@ def reach_parser() -> argparse.ArgumentParser:
                     "(no actuation), multi-start, and where the remaining error lies.",
         formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("target", metavar="TARGET", help="target mesh (PLY/OBJ/STL, mannequin frame) or a bundled body name")
-    p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file whose skin model is used")
+    p.add_argument("--rig", default=str(DEFAULT_RIG), help=RIG_HELP + ": its skin model is used")
     p.add_argument("--plant-rig", metavar="FILE", default=None,
                    help="the best reachable on a plant built from this rig file, driven through --rig's bridge and "
                         "scanner (what a benchmark scores against)")
@@ -244,7 +249,8 @@ def reach_parser() -> argparse.ArgumentParser:
                    help="target pose (default: the rig's [optimizer] pose_mode)")
     p.add_argument("--units", choices=["auto", "m", "cm", "mm"], default="auto", help="units of the target file")
     p.add_argument("--out", type=Path, default=None, help="folder for reach.json and reach.png "
-                                                          "(default: <rig run_dir>/reach-TARGET)")
+                                                          "(default: reach-TARGET in the rig's [optimizer] run_dir, else in "
+                                                          "~/.local/share/mannequin/runs)")
     p.add_argument("--seed", type=int, default=0, help="seed of the random starts")
     p.add_argument("--no-figures", action="store_true", help="write reach.json only")
     return p
@@ -265,12 +271,12 @@ def main(argv: list[str] | None = None) -> int:
         if args.plant_rig:
             predictor = SkinPredictor.for_plant(rig, load_rig(args.plant_rig))
         name = loaded.mesh.name or loaded.path.stem
-        out = args.out or rig.resolve(rig.optimizer.run_dir) / f"reach-{name}"
-        out = Path(out)
+        out = (Path(args.out).expanduser().resolve() if args.out
+               else rig.runs_dir(rig.optimizer.run_dir) / f"reach-{name}")
         if why := writable_folder(out):
             raise MannequinError(f"--out {out}: {why}")
     except (MannequinError, ValueError, OSError) as exc:
-        print(f"mannequin reach: error: {exc}", file=sys.stderr)
+        print(f"mannequin reach: {exc}", file=sys.stderr)
         return 2
     print(f"mannequin reach: {name} on rig {rig.name!r} ({rig.k} chambers), pose "
           f"{default_pose_mode(loaded, args.pose_mode) or rig.optimizer.pose_mode}"
@@ -280,7 +286,7 @@ def main(argv: list[str] | None = None) -> int:
                              seed=args.seed,
                              progress=lambda s: print(f"  {s}", flush=True))
     except MannequinError as exc:
-        print(f"mannequin reach: error: {exc}", file=sys.stderr)
+        print(f"mannequin reach: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         print("mannequin reach: interrupted", file=sys.stderr)
@@ -291,11 +297,12 @@ def main(argv: list[str] | None = None) -> int:
           f"({res.pose_mode} pose{', bound hit' if res.pose_bound_hit else ''}; given frame mean "
           f"{res.given_mean_err_mm:.2f} mm)")
     z = res.zones
-    for key, label in (("beyond_full_inflation", "beyond the fully inflated skin"),
-                       ("off_core_silhouette", "off the core's silhouette"),
-                       ("inside_core_at_rest", "inside the core at rest")):
-        print(f"  {label:<32} {100 * z[key]['share']:5.1f} % of the samples, gap mean {z[key]['gap_mean_mm']:.1f} mm, "
-              f"max {z[key]['gap_max_mm']:.1f} mm; error there {z[key]['error_mean_mm']:.1f} mm")
+    unreachable = [(key, label) for key, label in REACH_ZONES if z[key]["share"] > 0]
+    if unreachable:
+        print("  where no pressure reaches the target:")
+    for key, label in unreachable:
+        print(f"    {label:<44} {100 * z[key]['share']:5.1f} % of the samples, the target {z[key]['gap_mean_mm']:.1f} mm "
+              f"beyond it on average (at most {z[key]['gap_max_mm']:.1f} mm); error there {z[key]['error_mean_mm']:.1f} mm")
     print(f"  reachable samples: error mean {z['reachable']['error_mean_mm']:.2f} mm")
     print(f"  {res.model_solves} model solves, {res.wall_s:.0f} s; report: {path}"
           + ("" if args.no_figures else f" and {path.parent / 'reach.png'}"))

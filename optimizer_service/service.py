@@ -21,7 +21,7 @@ import msgspec
 import zenoh
 
 from shared import messages as msg, priority
-from shared.config import DEFAULT_RIG, RigConfig, load_rig, with_calibration
+from shared.config import DEFAULT_RIG, RIG_HELP, RigConfig, load_rig, with_calibration
 from shared.errors import ConfigError, GeometryError, MannequinError, PayloadError
 from shared.files import write_atomic
 from shared.geometry import Mesh, load_mesh
@@ -310,9 +310,13 @@ class OptimizerService:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="mannequin optimizer", description=__doc__)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
-    p.add_argument("--runs", metavar="DIR", help="where run folders go (default [jobs].run_dir of the rig)")
+    p = argparse.ArgumentParser(prog="mannequin optimizer", description=(
+        "Run the optimizer's job service: it takes shape jobs (mannequin run, resume), one at a time per rig, "
+        "drives the rig through the bridge and the scanner, writes each job's run folder as it goes and "
+        "publishes its progress."))
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
+    p.add_argument("--runs", metavar="DIR", help="where run folders go (default: the rig's [jobs] run_dir, "
+                                                 "else the per-user data folder ~/.local/share/mannequin/runs)")
     add_zenoh_arguments(p)
     return p
 
@@ -327,10 +331,10 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as exc:  # said now; every job that plans on the model is refused with it
             print(f"mannequin optimizer: {exc}: jobs that plan on the skin model are refused until it loads",
                   file=sys.stderr, flush=True)
-        run_root = Path(args.runs) if args.runs else rig.resolve(rig.jobs.run_dir)
+        run_root = Path(args.runs).expanduser().resolve() if args.runs else rig.runs_dir(rig.jobs.run_dir)
         run_root.mkdir(parents=True, exist_ok=True)
         ss = ServiceSession(SERVICE, Keys(rig.name), zenoh_config_from_args(args, rig))
-        service = OptimizerService(rig, ss, run_root.resolve())
+        service = OptimizerService(rig, ss, run_root)
         service.rig_path = rig_path
     except (MannequinError, OSError) as exc:
         print(f"mannequin optimizer: {exc}", file=sys.stderr)

@@ -14,16 +14,15 @@ from pathlib import Path
 
 import numpy as np
 
-from shared.config import DEFAULT_RIG
+from shared.cli import one_line_error
+from shared.config import DEFAULT_RIG, RIG_HELP
 from shared.errors import MannequinError
 
 PROG = "mannequin target"
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 2 (argparse prints the whole usage)
-        print(f"{PROG}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+    error = one_line_error  # one line, exit 2, also when main() is called without the dispatcher
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -31,7 +30,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("scan", metavar="SCAN", help="full-body scan (PLY/OBJ/STL/OFF/glTF) or a bundled name, e.g. dev_03_full")
     p.add_argument("--out", type=Path, required=True, metavar="TARGET.ply", help="where the RoI target mesh goes")
     p.add_argument("--units", choices=("auto", "m", "cm", "mm"), default="auto", help="units of SCAN (default: from its size)")
-    p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file whose [roi] cuts the target (default: %(default)s)")
+    p.add_argument("--rig", default=str(DEFAULT_RIG), help=RIG_HELP + ": its [roi] cuts the target")
     p.add_argument("--picture", action="store_true", help="also draw the body, its frame and the RoI to TARGET.png")
     return p
 
@@ -71,7 +70,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, written: lis
         print(f"{PROG}: reading {scan} (registering a full body takes a few seconds)", flush=True)
         loaded = load_target(str(scan), rig, units=args.units, full_body=True)
     except (MannequinError, ValueError, OSError) as exc:
-        print(f"{PROG}: error: {exc}", file=sys.stderr)
+        print(f"{PROG}: {exc}", file=sys.stderr)
         return 2
     for line in loaded.notices:
         print(f"  {line}")

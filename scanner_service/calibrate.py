@@ -28,7 +28,8 @@ from typing import Sequence
 
 import numpy as np
 
-from shared.config import RigConfig, load_rig
+from shared.cli import one_line_error
+from shared.config import RIG_HELP, RigConfig, load_rig
 from shared.errors import MannequinError
 from shared.transforms import invert_transform, pose_delta, transform_points
 
@@ -245,9 +246,7 @@ def _toml(t: np.ndarray) -> str:
 
 
 class _Parser(argparse.ArgumentParser):
-    def error(self, message: str):  # one line, exit 2 (argparse prints the whole usage)
-        print(f"{self.prog}: error: {message}", file=sys.stderr)
-        raise SystemExit(2)
+    error = one_line_error  # one line, exit 2, also when main() is called without the dispatcher
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -257,7 +256,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = _Parser(prog="mannequin scanner-calibrate", description=__doc__.split("\n\n")[0],
                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--scan", metavar="FILE", help="a zero-pressure scan in the scanner frame (PLY/PCD, metres), taken "
                                                    "as it is (no rig to ask whether it was vented); default: one "
                                                    "capture from the running scanner service, refused unless the "

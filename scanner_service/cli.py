@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.config import load_rig
+from shared.config import RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.session import add_zenoh_arguments, zenoh_config_from_args
 from shared.lifecycle import stop_on_signals, wait_until_stopped
@@ -13,7 +13,7 @@ from shared.lifecycle import stop_on_signals, wait_until_stopped
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin scanner", description=__doc__)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--source", choices=["virtual", "replay", "watch", "realsense"],
                    help="override [scanner].source")
     p.add_argument("--replay", metavar="PATH", help="replay this folder or file (implies --source replay)")

@@ -80,6 +80,34 @@ class _PlainHelp:
         return text
 
 
+def argparse_sentence(message: str) -> str:
+    """argparse's error text in the commands' own words: "argument --initial: ..." becomes "--initial: ..."."""
+    return message[len("argument "):] if message.startswith("argument ") else message
+
+
+def one_line_error(self: argparse.ArgumentParser, message: str):
+    """Every parser's error: one line ``mannequin CMD: what is wrong``, exit 2 (argparse printed its usage block
+    first, and "error:" where the commands' own checks did not)."""
+    hint = f" (`{self.prog} --help` lists them)" if message.startswith(("unrecognized", "the following")) else ""
+    print(f"{self.prog}: {argparse_sentence(message)}{hint}", file=sys.stderr)
+    raise SystemExit(2)
+
+
+def console(**kwargs):
+    """A rich Console for a command's output. On a terminal: rich's own (colour, the terminal's width). Piped
+    or redirected: no colour, no markup styling and no wrapping at 80 columns (a table row or a printed
+    ``mannequin resume ...`` command stays on one line for grep, a log or a script)."""
+    from rich.console import Console
+
+    if sys.stdout.isatty():
+        return Console(**kwargs)
+    return Console(**{"width": PIPED_WIDTH, "soft_wrap": True, "color_system": None, "highlight": False} | kwargs)
+
+
+# Columns of a rich Console whose output is piped: wide enough that no line of ours wraps.
+PIPED_WIDTH = 1000
+
+
 def _plain_formatter(self):
     cls = self.formatter_class
     if not issubclass(cls, _PlainHelp):
@@ -216,6 +244,7 @@ def main(argv: list[str] | None = None) -> int:
 def _main(argv: list[str] | None) -> int:
     argv = sys.argv[1:] if argv is None else argv
     argparse.ArgumentParser._get_formatter = _plain_formatter  # every subcommand's parser, plain help
+    argparse.ArgumentParser.error = one_line_error  # ... and one-line errors
     parser = argparse.ArgumentParser(
         prog="mannequin",
         description="Control software for the soft robotic mannequin (bridge, scanner, optimizer, virtual rig).",

@@ -7,7 +7,7 @@ parses, so a negative number reaches these checks.)
 from __future__ import annotations
 
 import argparse
-import os
+import tempfile
 from pathlib import Path
 
 def int_at_least(low: int):
@@ -29,7 +29,11 @@ def pressures(text: str) -> list[float]:
 
 
 def writable_folder(folder: Path) -> str | None:
-    """None if ``folder`` can be created and written, else a sentence saying why not."""
+    """None if ``folder`` can be created and written, else a sentence saying why not.
+
+    The nearest folder that exists is tried with a real (unnamed, at once removed) file: permission bits
+    alone say yes to root everywhere, also on a read-only mount or under /proc, where the write fails.
+    """
     probe = Path(folder).expanduser()
     while not probe.exists():
         if probe.parent == probe:
@@ -37,6 +41,9 @@ def writable_folder(folder: Path) -> str | None:
         probe = probe.parent
     if not probe.is_dir():
         return f"{probe} is not a folder"
-    if not os.access(probe, os.W_OK | os.X_OK):
-        return f"{probe} is not writable"
+    try:
+        with tempfile.TemporaryFile(dir=probe):
+            pass
+    except OSError as exc:
+        return f"{probe} is not writable ({exc.strerror or exc})"
     return None

@@ -17,6 +17,7 @@ from typing import Annotated, Literal
 
 import msgspec
 import numpy as np
+import platformdirs
 
 from .errors import ConfigError
 from .keys import check_rig_name
@@ -25,6 +26,17 @@ from .registry import DEFAULT_PHYSICS, DEFAULT_SOLVER, DEVICES, PHYSICS, PHYSICS
 PROJECT_ROOT = Path(__file__).resolve().parent.parent
 RIGS_DIR = PROJECT_ROOT / "deploy" / "rigs"
 DEFAULT_RIG = RIGS_DIR / "sim.toml"
+# every command's --rig help: the default as the path it is (a relative one reads as relative to where you are)
+RIG_HELP = f"rig file (default: the virtual rig, {DEFAULT_RIG})"
+RUN_DIR_HELP = ("empty: the per-user data folder (~/.local/share/mannequin/runs on Linux, under $XDG_DATA_HOME "
+                "when set); relative: to the rig file's folder")
+
+
+def user_runs_dir() -> Path:
+    """Where run folders and reports go unless a rig file says otherwise: ``runs`` in the user's data folder
+    (platformdirs: ``$XDG_DATA_HOME/mannequin/runs``, else ``~/.local/share/mannequin/runs`` on Linux), the
+    same for every command and service a user starts, wherever the rig file lies."""
+    return platformdirs.user_data_path("mannequin") / "runs"
 
 
 def _m(description: str, **constraints) -> msgspec.Meta:
@@ -390,7 +402,7 @@ class OptimizerConfig(Section):
     pose_bound_deg: Annotated[float, _m("bounded pose: largest rotation from the initial alignment", ge=0.0)] = 5.0
     pose_bound_mm: Annotated[float, _m("bounded pose: largest translation from the initial alignment", ge=0.0)] = 15.0
     incremental_step: Annotated[float, _m("baseline step, in units of Δ", gt=0.0)] = 1.0
-    run_dir: Annotated[str, _m("where job run folders go")] = "../../runs"
+    run_dir: Annotated[str, _m("where the reports of mannequin solve and reach go; " + RUN_DIR_HELP)] = ""
     line_step_kpa: Annotated[float, _m("first line-search step (largest pressure change), then adapted",
                                        gt=0.0)] = 4.0
     min_step_kpa: Annotated[float, _m("the line search gives up below this step", gt=0.0)] = 0.125
@@ -407,7 +419,7 @@ class OptimizerConfig(Section):
 
 
 class JobsConfig(Section):
-    """Shape jobs over Zenoh: how the optimizer service drives the rig (ServicePlant) and keeps records."""
+    """Shape jobs over Zenoh: how the optimizer service drives the rig and keeps its records."""
 
     setpoint_timeout_s: Annotated[float, _m("wait for the bridge to acknowledge a setpoint", gt=0.0)] = 5.0
     settle_timeout_s: Annotated[float, _m("wait for the bridge's settled signal", gt=0.0)] = 60.0
@@ -421,7 +433,7 @@ class JobsConfig(Section):
                                            gt=0.0, le=30.0)] = 10.0
     pause_timeout_s: Annotated[float, _m("a job pauses this long for a missing service before it fails",
                                          gt=0.0)] = 120.0
-    run_dir: Annotated[str, _m("where job run folders go (relative: to the rig file's folder)")] = "../../runs"
+    run_dir: Annotated[str, _m("where job run folders go; " + RUN_DIR_HELP)] = ""
     rest_kpa: Annotated[list[float], _m("pressures (kPa, one per chamber) a job leaves the rig at when it ends, "
                                         "however it ends; empty: vent to atmosphere", max_length=64)] = []
     rest_timeout_s: Annotated[float, _m("how long the end of a job waits for the rig to reach its rest", gt=0.0)] = 30.0
@@ -549,6 +561,11 @@ class RigConfig(Section):
         if str(path) in _bundled_defaults():
             return (RIGS_DIR / p).resolve()
         return (Path(self.base_dir) if self.base_dir else RIGS_DIR) / p
+
+    def runs_dir(self, value: str) -> Path:
+        """A run-folder root from this config (``jobs.run_dir``, ``optimizer.run_dir``) as an absolute path:
+        empty is the per-user data folder (:func:`user_runs_dir`), relative is to the rig file's folder."""
+        return (self.resolve(value) if value else user_runs_dir()).resolve()
 
     def path(self, key: str, *, must_exist: bool = True) -> Path:
         """The file named by ``key`` (``"simulation.core_full_mesh"``), resolved; a missing one is a

@@ -17,7 +17,7 @@ import numpy as np
 import zenoh
 
 from shared import messages as msg
-from shared.config import load_rig
+from shared.config import RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
@@ -31,7 +31,7 @@ from .rig import VirtualWorld, WorldSnapshot
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin sim", description=__doc__)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--link", metavar="PATH", help="symlink to create at the pty (default: the rig's [serial] port)")
     p.add_argument("--time-scale", type=float,
                    help="speed-up of the skin's settling lag (default [simulation].time_scale)")

@@ -8,7 +8,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.config import load_rig
+from shared.config import RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import ServiceSession, add_zenoh_arguments, zenoh_config_from_args
@@ -19,7 +19,7 @@ from .openpneu_emulator import make_emulator
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="mannequin emulator", description=__doc__)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--link", metavar="PATH", help="symlink to create at the pty (default: the rig's [serial] port)")
     p.add_argument("--time-scale", type=float, help="simulated seconds per wall second (default from the rig)")
     p.add_argument("--seed", type=int, help="random seed (default from the rig)")

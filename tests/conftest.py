@@ -10,10 +10,16 @@ set of system resources (network namespaces). Ports and pty paths are per test (
 from __future__ import annotations
 
 import os
+import tempfile
 
 import pytest
 
 from tests.support import Proc, free_tcp_port, mannequin
+
+# Run folders and reports a test does not place itself go to the per-user data folder
+# (shared.config.user_runs_dir): here one of the test run's own, not the home folder of whoever runs it.
+# Set before any test starts a child process, so the services and commands they start inherit it.
+os.environ["XDG_DATA_HOME"] = tempfile.mkdtemp(prefix="mannequin-test-data-")
 
 XDIST_GROUPS = {
     "tests/e2e/test_end_to_end.py": "e2e",  # one stack of four services per module, its jobs in sequence

@@ -152,7 +152,7 @@ def test_mannequin_up_cli_supervises_and_stops_on_sigint(tmp_path):
         pids = [r["pid"] for r in recs] + [r["grandchild"] for r in recs]
         assert len(pids) == 4 and all(pid_alive(p) for p in pids)
         up.popen.send_signal(signal.SIGINT)  # the launcher only, as a terminal's Ctrl-C would reach it
-        assert up.popen.wait(30) == 0, up.output
+        assert up.popen.wait(30) == 128 + signal.SIGINT, up.output  # 130, as demo and run end on Ctrl-C
     finally:
         up.stop()
     assert "mannequin up: stopped" in up.output

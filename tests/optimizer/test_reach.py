@@ -87,7 +87,7 @@ def test_reach_cli_writes_json_and_picture_and_refuses_bad_arguments(coarse, tmp
     assert np.abs(np.array(data["a_kpa"]) - A_TRUE).max() < 0.2
     assert (out / "reach.png").stat().st_size > 10_000
     printed = capsys.readouterr().out
-    assert "best reachable: mean" in printed and "beyond the fully inflated skin" in printed
+    assert "best reachable: mean" in printed and "reachable samples: error mean" in printed
     for bad in (["nosuch_body"], [str(folder / "own_skin.ply"), "--out", "/etc/passwd/x"],
                 [str(folder / "own_skin.ply"), "--pose-mode", "sideways"]):
         with pytest.raises(SystemExit) if "--pose-mode" in bad else _no_raise():

@@ -38,7 +38,7 @@ def test_bad_arguments_exit_2_with_one_line(tmp_path):
         p = _target(*args)
         assert p.returncode == 2, (args, p.stdout, p.stderr)
         lines = p.stderr.strip().splitlines()
-        assert len(lines) == 1 and lines[0].startswith("mannequin target: error:"), (args, p.stderr)
+        assert len(lines) == 1 and lines[0].startswith("mannequin target: ") and "error:" not in lines[0], (args, p.stderr)
         assert not (tmp_path / "x.ply").exists()
 
 

@@ -1,0 +1,99 @@
+"""What a newcomer met on the first day (issue 29, items 1 and 4): the rig file decides the endpoint of
+``mannequin up`` and where run folders go, printed paths are resolved, errors are one line in one voice,
+piped output is not wrapped. Unit tests: no stack is started."""
+
+from __future__ import annotations
+
+import io
+import re
+from pathlib import Path
+
+import pytest
+
+from shared.cli import console, main
+from shared.cliargs import writable_folder
+from shared.config import DEFAULT_RIG, load_rig, user_runs_dir
+
+
+def _rig_copy(folder: Path, *, port: int = 7611, extra: str = "") -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    text = DEFAULT_RIG.read_text().replace("tcp/127.0.0.1:7447", f"tcp/127.0.0.1:{port}")
+    path = folder / "copy.toml"
+    path.write_text(text + extra)
+    return path
+
+
+def test_up_takes_the_rig_files_endpoint_and_hands_the_services_absolute_paths(tmp_path, monkeypatch):
+    """`mannequin up --rig copy.toml` started everything on 7447 while status, run and monitor used the
+    file's 7611 and could not see that stack."""
+    from deploy.launcher import build_parser, stack_from_args
+
+    _rig_copy(tmp_path / "lab")
+    monkeypatch.chdir(tmp_path / "lab")
+    stack = stack_from_args(build_parser().parse_args(["--rig", "copy.toml", "--log-dir", "logs"]))
+    assert stack.endpoint == "tcp/127.0.0.1:7611"
+    for spec in stack.specs:
+        argv = list(spec.argv)
+        assert argv[argv.index("--connect") + 1] == "tcp/127.0.0.1:7611", argv
+        assert argv[argv.index("--rig") + 1] == str(tmp_path / "lab" / "copy.toml"), argv  # children run elsewhere
+    assert stack.log_dir == tmp_path / "lab" / "logs"
+    given = stack_from_args(build_parser().parse_args(["--rig", "copy.toml", "--endpoint", "tcp/127.0.0.1:7000"]))
+    assert given.endpoint == "tcp/127.0.0.1:7000"  # the flag still wins
+
+
+def test_run_folders_default_to_the_per_user_data_folder_wherever_the_rig_file_lies(tmp_path, monkeypatch):
+    """With the rig file one folder below the root, `../../runs` put every job in /runs, printed as
+    `<rig folder>/../../runs`."""
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
+    rig = load_rig(_rig_copy(tmp_path / "a"))
+    for value in (rig.jobs.run_dir, rig.optimizer.run_dir):
+        assert rig.runs_dir(value) == user_runs_dir() == tmp_path / "data" / "mannequin" / "runs"
+    own = load_rig(_rig_copy(tmp_path / "b", extra='\n[jobs]\nrun_dir = "../runs"\n'))
+    assert own.runs_dir(own.jobs.run_dir) == tmp_path / "runs"  # relative to the rig file, resolved: no '..'
+
+
+def test_doctor_names_the_resolved_run_folder(tmp_path, monkeypatch):
+    from deploy.doctor import check_disk
+
+    monkeypatch.setenv("XDG_DATA_HOME", str(tmp_path / "data"))
+    check = check_disk(load_rig(_rig_copy(tmp_path / "a")))
+    assert str(tmp_path / "data" / "mannequin" / "runs") in check.detail and ".." not in check.detail, check
+
+
+@pytest.mark.parametrize("argv,what", [
+    (["solve", "dev_01", "--initial", "500,0,0,0"], "--initial for chamber 'chest' is 500.0 kPa"),
+    (["run", "dev_01", "--max-steps", "0"], "--max-steps: must be in 1..1000, got 0"),
+    (["target", "--units", "inch"], "--units: invalid choice: 'inch'"),
+    (["doctor", "--no-such-option"], "unrecognized arguments: --no-such-option"),
+    (["solve", "dev_01", "--out", "/proc/mannequin-report"], "--out /proc/mannequin-report: /proc is not writable"),
+])
+def test_a_bad_argument_is_one_line_in_one_voice(argv, what, capsys, tmp_path, monkeypatch):
+    """`solve --initial 500,0,0,0` printed the whole usage block before its line, errors began
+    `mannequin solve: error:` in one place and `mannequin solve: --rig:` in another."""
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(SystemExit) as info:
+        code = main(argv)
+        raise SystemExit(code)
+    err = capsys.readouterr().err
+    assert info.value.code == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"mannequin {argv[0]}: "), err
+    assert what in lines[0] and "error:" not in lines[0] and "usage" not in err, err
+
+
+def test_a_folder_root_may_not_write_is_refused_before_the_work():
+    """Permission bits say yes to root under /proc; the write then fails after the solve's minutes."""
+    assert writable_folder(Path("/proc/mannequin-report"))
+    assert writable_folder(Path("/etc/passwd/x"))
+    assert writable_folder(Path("/tmp")) is None
+
+
+def test_piped_output_is_neither_wrapped_nor_coloured(monkeypatch):
+    """Piped, rich wrapped at 80 columns: table rows and the printed `mannequin resume ...` broke."""
+    out = io.StringIO()
+    monkeypatch.setattr("sys.stdout", out)
+    c = console(file=out)
+    long = "mannequin resume " + "/a/very/long/run/folder" * 8
+    c.print(f"[bold]{long}[/]")
+    assert out.getvalue() == long + "\n"
+    assert not re.search("\x1b\\[", out.getvalue())
