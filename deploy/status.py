@@ -52,6 +52,22 @@ STATUS_KEYS = {"sim": "sim_status", "bridge": "bridge_status", "scanner": "scann
                "optimizer": "optimizer_status"}
 
 
+def scanner_line(info: dict) -> str:
+    """The scanner's rate, what it skipped and its last error, marked as earlier when the source runs now
+    (a start-up error kept in the status while frames flow is history, not the scanner's state)."""
+    if info.get("watched") is False:  # the live cloud is processed only for a subscriber
+        rate = f"{info.get('rate_hz', 0):g} Hz, live cloud idle (no subscriber; captures answered)"
+    else:
+        rate = f"{info.get('rate_achieved_hz', 0):.1f}/{info.get('rate_hz', 0):g} Hz"
+    state = info.get("state", "")
+    line = f"{info.get('source')} at {rate}" + ("" if state in ("running", "") else f", source {state}")
+    if drops := info.get("drops", 0):
+        line += f", {drops} frames skipped to keep up (a newer frame came before one was processed)"
+    if last := info.get("last_error"):
+        line += f", earlier error (the source has run since): {last}" if state == "running" else f", last error: {last}"
+    return line
+
+
 def health_line(service: str, info: dict) -> str:
     """One line of what matters most about a service, from its status reply."""
     if service == "bridge":
@@ -60,13 +76,7 @@ def health_line(service: str, info: dict) -> str:
         line = f"mode {info.get('mode')}, faults {faults}, setpoint {[round(x, 2) for x in sp]} kPa"
         return line + (f" ({info['waiting']})" if info.get("waiting") else "")
     if service == "scanner":
-        if info.get("watched") is False:  # the live cloud is processed only for a subscriber
-            rate = f"{info.get('rate_hz', 0):g} Hz, live cloud idle (no subscriber; captures answered)"
-        else:
-            rate = f"{info.get('rate_achieved_hz', 0):.1f}/{info.get('rate_hz', 0):g} Hz"
-        return (f"{info.get('source')} at {rate}, "
-                f"drops {info.get('drops', 0)}" + (f", last error: {info['last_error']}" if info.get("last_error")
-                                                     else ""))
+        return scanner_line(info)
     if service == "sim":
         tp = info.get("true_pressure_kpa") or []
         return f"true pressure {[round(x, 2) for x in tp]} kPa, {info.get('solves', 0)} skin solves"

@@ -97,3 +97,18 @@ def test_piped_output_is_neither_wrapped_nor_coloured(monkeypatch):
     c.print(f"[bold]{long}[/]")
     assert out.getvalue() == long + "\n"
     assert not re.search("\x1b\\[", out.getvalue())
+
+
+def test_status_marks_a_scanner_error_from_before_the_source_ran_as_earlier():
+    """`status` kept a start-up scanner error while the sim ran, as if current, and showed `drops 13803`
+    unexplained."""
+    from deploy.status import health_line
+
+    info = {"source": "virtual", "rate_hz": 10.0, "rate_achieved_hz": 9.8, "watched": True, "drops": 13803,
+            "state": "running", "last_error": "no sim/surface yet; retrying in 0.5 s"}
+    line = health_line("scanner", info)
+    assert "earlier error (the source has run since): no sim/surface yet" in line, line
+    assert "13803 frames skipped to keep up" in line, line
+    failing = health_line("scanner", info | {"state": "retrying", "drops": 0})
+    assert "source retrying" in failing and "last error: no sim/surface yet" in failing, failing
+    assert "earlier" not in failing and "skipped" not in failing, failing

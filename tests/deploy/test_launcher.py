@@ -6,6 +6,7 @@ import io
 import os
 import signal
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -48,7 +49,8 @@ def test_services_of_virtual_and_real_rigs():
         service_names(lab, ["sim"])
     specs = default_services(sim, "r.toml", "tcp/127.0.0.1:7999", only=["bridge"])
     assert [s.name for s in specs] == ["bridge"]
-    assert specs[0].argv[-5:] == ("bridge", "--rig", "r.toml", "--connect", "tcp/127.0.0.1:7999")
+    # the rig file as an absolute path: the children run in the project's folder, not the caller's
+    assert specs[0].argv[-5:] == ("bridge", "--rig", str(Path("r.toml").resolve()), "--connect", "tcp/127.0.0.1:7999")
     secure = default_services(lab, "r.toml", "ignored", zenoh_config="deploy/zenoh/client-tls.json5")
     assert all(s.argv[-2:] == ("--zenoh-config", "deploy/zenoh/client-tls.json5") for s in secure)
 
