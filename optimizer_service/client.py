@@ -160,6 +160,16 @@ def result_table(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgre
     return t
 
 
+def about(what: str, value: str, exc: Exception) -> str:
+    """``WHAT VALUE: why``, the value said once: a loader's error that already begins with it is not prefixed
+    with it again ("TARGET x.ply: x.ply: vertices hold NaN" read twice)."""
+    why = str(exc)
+    for said in {value, str(Path(value).expanduser().resolve())}:
+        if why.startswith(f"{said}: "):
+            why = why[len(said) + 2:]
+    return f"{what} {value}: {why}"
+
+
 def _job_status(session: zenoh.Session, keys: Keys, job_id: str) -> msg.JobReply:
     return request(session, keys, msg.JobStatusQuery(job_id=job_id), timeout_s=STATUS_QUERY_S)
 
@@ -382,7 +392,7 @@ def run_main(argv: list[str] | None = None) -> int:
         try:
             resolve_target(args.target)
         except MannequinError as exc:
-            raise UsageError(f"TARGET {args.target}: {exc}") from None
+            raise UsageError(about("TARGET", args.target, exc)) from None
         if args.initial is not None:
             try:
                 rig.check_pressures(args.initial, what="--initial")
@@ -393,7 +403,7 @@ def run_main(argv: list[str] | None = None) -> int:
         try:
             loaded = load_target(args.target, rig, units=args.units, full_body=args.full_body)
         except MannequinError as exc:
-            raise UsageError(f"TARGET {args.target}: {exc}") from None
+            raise UsageError(about("TARGET", args.target, exc)) from None
         for note in loaded.notices:
             print(f"mannequin run: {note}", flush=True)
         initial = None

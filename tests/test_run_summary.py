@@ -65,3 +65,19 @@ def test_a_cancelled_job_shows_the_rig_vented_not_its_last_pressures_as_held():
     assert "best pressures before it cancelled, kPa" in text, text
     assert "the rig now" in text and "vented (vent requested" in text, text
     assert "pressures kPa " not in text  # the old row read as if the rig still held them
+
+
+def test_a_target_error_names_the_file_once(tmp_path, monkeypatch):
+    """`run nan_roi.ply` said "TARGET nan_roi.ply: nan_roi.ply: vertices hold NaN or inf"."""
+    from optimizer_service.client import about
+    from optimizer_service.targets import load_target
+    from shared.errors import MannequinError
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "fake.ply").write_text("not a mesh")
+    try:
+        load_target("fake.ply", load_rig())
+    except MannequinError as exc:
+        line = about("TARGET", "fake.ply", exc)
+    assert line.startswith("TARGET fake.ply: ") and line.count("fake.ply") == 1, line
+    assert about("TARGET", "dev_01", ValueError("no such body")) == "TARGET dev_01: no such body"
