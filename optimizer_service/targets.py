@@ -90,10 +90,14 @@ def load_target(spec: str, rig, *, units: str = "auto", full_body: bool | None =
             notices.append(_units_notice(path, scale, units))
         return LoadedTarget(Mesh(raw.vertices * scale, raw.triangles, raw.name), None, notices, path)
     if body_scale is None:
-        names = "m, cm or mm" if units == "auto" else units
-        raise GeometryError(f"{path}: length {extent:g} along its long axis is not a standing body's "
-                            f"({FULL_BODY_EXTENT_M[0]}–{FULL_BODY_EXTENT_M[1]} m) in {names}; "
-                            "name its units, or it is not a full-body scan")
+        span = f"({FULL_BODY_EXTENT_M[0]}–{FULL_BODY_EXTENT_M[1]} m)"
+        if units == "auto":
+            raise GeometryError(f"{path}: length {extent:g} along its long axis is not a standing body's {span} "
+                                "in m, cm or mm; give --units, or it is not a full-body scan")
+        fits = [name for name in ("m", "cm", "mm") if _full_body_scale(extent, name) is not None]
+        hint = f"in {fits[0]} it would be one: try --units {fits[0]}" if fits else "it is not a full-body scan"
+        raise GeometryError(f"{path}: read in {units} (--units) it is {extent * UNIT_SCALE[units]:g} m along its "
+                            f"long axis, not a standing body's {span}; {hint}")
     if body_scale != 1.0 or units != "auto":
         notices.append(_units_notice(path, body_scale, units))
     scan = Mesh(raw.vertices * body_scale, raw.triangles, raw.name)

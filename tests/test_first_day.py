@@ -112,3 +112,14 @@ def test_status_marks_a_scanner_error_from_before_the_source_ran_as_earlier():
     failing = health_line("scanner", info | {"state": "retrying", "drops": 0})
     assert "source retrying" in failing and "last error: no sim/surface yet" in failing, failing
     assert "earlier" not in failing and "skipped" not in failing, failing
+
+
+def test_a_full_body_scan_in_other_units_than_given_says_which_fit():
+    """`target SCAN --units mm` on a file in metres said "name its units" though the user had."""
+    from optimizer_service.targets import load_target
+    from shared.errors import MannequinError
+
+    with pytest.raises(MannequinError) as info:
+        load_target("dev_01_full", load_rig(), units="mm", full_body=True)
+    text = str(info.value)
+    assert "read in mm (--units)" in text and "try --units m" in text and "name its units" not in text, text

@@ -68,7 +68,7 @@ def test_a_tilted_body_is_still_a_body(rig, tmp_path, full_body):
 def test_wrong_units_and_wrong_kind_are_refused(rig, tmp_path, full_body):
     body = full_body("dev_05")
     save_mesh(tmp_path / "body_cm.ply", Mesh(body.vertices * 100.0, body.triangles))
-    with pytest.raises(GeometryError, match=r"not a standing body's .* in mm"):
+    with pytest.raises(GeometryError, match=r"read in mm \(--units\) .* not a standing body's .*: try --units cm"):
         load_target(str(tmp_path / "body_cm.ply"), rig, units="mm", full_body=True)
     with pytest.raises(GeometryError, match="not a standing body's"):
         load_target("dev_05", rig, full_body=True)  # the bundled RoI is no full body
