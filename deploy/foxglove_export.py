@@ -217,7 +217,7 @@ def export_main(argv: list[str] | None = None) -> int:
         print(f"{prog}: IN.mcap {exc}", file=sys.stderr)
         return 2
     kept = f"{native} native and " if args.keep_native else ""
-    print(f"{prog}: wrote {kept}{fox} Foxglove message(s) (of {native} recorded) to {args.out}")
+    print(f"{prog}: wrote {kept}{fox} Foxglove message(s) (of {native} recorded) to {Path(args.out).resolve()}")
     return 0
 
 

@@ -221,7 +221,7 @@ def record_main(argv: list[str] | None = None) -> int:
     try:
         rig = load_rig(args.rig)
         keys = Keys(rig.name)
-        out = Path(args.out)
+        out = Path(args.out).expanduser().resolve()  # printed as the full path
         out.parent.mkdir(parents=True, exist_ok=True)
         stream = open(out, "wb")
     except (MannequinError, OSError) as exc:

@@ -56,6 +56,7 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, written: lis
     import open3d  # noqa: F401  (loaded here, before "reading": the registration needs it anyway)
 
     from shared.config import load_rig
+    from shared.cliargs import writable_folder
     from shared.files import atomic_path, write_atomic
     from shared.geometry import MESH_SUFFIXES, save_mesh
 
@@ -64,6 +65,9 @@ def _run(parser: argparse.ArgumentParser, args: argparse.Namespace, written: lis
         parser.error(f"--out {args.out}: not a mesh file name (use one of {', '.join(sorted(MESH_SUFFIXES))})")
     if not args.out.parent.is_dir():
         parser.error(f"--out {args.out}: folder {args.out.parent} does not exist")
+    if why := writable_folder(args.out.parent):
+        parser.error(f"--out {args.out}: {why}")
+    args.out = args.out.expanduser().resolve()  # printed as the full path
     try:
         rig = load_rig(args.rig)
         scan = resolve_target(args.scan)

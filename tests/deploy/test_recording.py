@@ -131,7 +131,7 @@ def test_replay_rejects_a_negative_speed(tmp_path):
     proc = Proc(mannequin("replay", "x.mcap", "--speed", "-1"), "replay-speed", tmp_path)
     assert proc.popen.wait(30) == 2
     proc.stop()
-    assert "argument --speed: must be at least 0" in proc.output
+    assert "mannequin replay: --speed: must be at least 0" in proc.output
 
 
 def test_as_rig_moves_only_keys_of_the_recorded_rig():
