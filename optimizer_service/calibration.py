@@ -34,6 +34,7 @@ from typing import Callable
 import msgspec
 import numpy as np
 
+from shared.cliargs import writable_folder
 from shared.config import Calibration, RIG_HELP, RigConfig, calibration_path
 from shared.errors import MannequinError
 
@@ -960,6 +961,10 @@ def main(argv: list[str] | None = None) -> int:
             use_plant = True
         spec = spec or "zenoh"
         n_held = args.holdout if args.holdout is not None else max(2, n_fit // 3)
+        keep = calibration_path(args.rig)  # checked before the sequence: a calibration takes many actuations
+        if why := writable_folder(keep.parent):
+            raise MannequinError(f"--rig {args.rig}: the calibration is kept beside it as {keep}, but {why}; "
+                                 "copy the rig file to a folder you can write")
         n_samples = int(np.prod(rig.roi.sample_grid))
         fit_shots, held = [], []
         for d in args.from_runs:

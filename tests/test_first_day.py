@@ -123,3 +123,20 @@ def test_a_full_body_scan_in_other_units_than_given_says_which_fit():
         load_target("dev_01_full", load_rig(), units="mm", full_body=True)
     text = str(info.value)
     assert "read in mm (--units)" in text and "try --units m" in text and "name its units" not in text, text
+
+
+def test_calibrate_refuses_a_rig_folder_it_cannot_write_before_any_actuation(tmp_path, monkeypatch, capsys):
+    """The calibration is kept beside the rig file: a folder that cannot take it was found only after the
+    whole sequence of actuations. A read-only folder cannot be made for root here, so the folder check
+    itself is stood in for (its real-file probe has its own test above); the plant must never load."""
+    import optimizer_service.calibration as calibration
+    import optimizer_service.plant as plant
+
+    rig = _rig_copy(tmp_path / "ro")
+    monkeypatch.setattr(calibration, "writable_folder", lambda folder: f"{folder} is not writable")
+    monkeypatch.setattr(plant, "load_plant", lambda *a, **k: pytest.fail("the plant loaded before the refusal"))
+    assert main(["calibrate", "--rig", str(rig), "--plant", "sim"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == (f"mannequin calibrate: --rig {rig}: the calibration is kept beside it as "
+                   f"{tmp_path / 'ro' / 'copy.calibration.toml'}, but {tmp_path / 'ro'} is not writable; copy the "
+                   "rig file to a folder you can write"), err
