@@ -84,6 +84,15 @@ def request(session: zenoh.Session, keys: Keys, req, timeout_s: float = 30.0) ->
     return msg.decode(r.ok.payload.to_bytes(), msg.JobReply)
 
 
+# widths of the progress columns: act, step, kind, D, mean mm, max mm (then the pressures)
+PROGRESS_WIDTHS = (4, 4, 11, 8, 8, 7)
+
+
+def _columns(cells: list[str]) -> str:
+    """A progress row or its header, each column left-aligned at its width (a row starts with its number)."""
+    return "  ".join([f"{c:<{w}}" for c, w in zip(cells, PROGRESS_WIDTHS)] + cells[len(PROGRESS_WIDTHS):])
+
+
 def progress_row(p: msg.JobProgress) -> list[str]:
     return [str(p.actuation), str(p.step), p.kind, f"{p.D:.4g}", f"{p.mean_err_mm:.2f}", f"{p.max_err_mm:.1f}",
             " ".join(f"{x:5.2f}" for x in p.a_kpa)]
@@ -99,12 +108,13 @@ def _at_zero(a_kpa) -> bool:
     return bool(a_kpa) and all(abs(x) <= ZERO_KPA for x in a_kpa)
 
 
-def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress]) -> list[str]:
+def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress], budget: int | None = None) -> list[str]:
     """What the job changed, in plain sentences, from its result and the actuations this client saw.
 
     The error at zero pressure (the actuation that measured the rig there) beside the error at the end, and
     the change; when the job ended done where it started, at zero pressure, a sentence saying that zero is
-    already the closest this pose allows, and what to try instead.
+    already the closest this pose allows, and what to try instead (or, when the job's actuation ``budget`` ended
+    it, that the budget did).
     """
     lines: list[str] = []
     zero = next((r for r in records if _at_zero(r.a_kpa)), None)
@@ -122,6 +132,10 @@ def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress]) -> list[st
                      f"mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm (change of the mean "
                      f"{change:+.2f} mm{share})")
     if res.state == "done" and zero is not None and _at_zero(res.a_opt_kpa):
+        if budget is not None and res.actuations >= budget:
+            lines.append(f"the budget of {budget} actuations ended the job before it found anything closer than zero "
+                         "pressure; give it more (--max-actuations) to know whether zero is the best this pose allows")
+            return lines
         if res.pose_mode == "free":
             instead = ("try another body, or `mannequin reach TARGET` to see where the error lies (beyond full "
                        "inflation, off the core, inside it)")
@@ -134,9 +148,10 @@ def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress]) -> list[st
     return lines
 
 
-def result_table(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = ()) -> Table:
-    """The job's summary: what it found, the error at zero pressure and at the end, and the rig's state now."""
-    t = Table(title=f"job {res.job_id}: {res.state}", show_header=False)
+def result_rows(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
+                budget: int | None = None) -> list[tuple[str, str]]:
+    """The job's summary as (label, text) rows: what it found, the error at zero pressure and at the end, the
+    rig's state now. A row with an empty label continues the one before."""
     steps = f"{res.steps}" + (f" ({res.broyden_steps} of them without new probes)" if res.broyden_steps else "")
     rows = [("solver", res.solver), ("actuations", str(res.actuations)), ("descent steps", steps)]
     if res.a_opt_kpa:
@@ -154,10 +169,30 @@ def result_table(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgre
     rows += [("wall time", f"{res.wall_s:.0f} s"), ("run folder", res.run_dir)]
     if res.reason:
         rows.append(("why it stopped", res.reason))
-    rows += [("", line) for line in outcome_lines(res, list(records))]
-    for k, v in rows:
+    outcome = outcome_lines(res, list(records), budget)
+    rows += [("outcome" if i == 0 else "", line) for i, line in enumerate(outcome)]
+    return rows
+
+
+def result_table(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
+                 budget: int | None = None) -> Table:
+    """The summary as a table, for a terminal."""
+    t = Table(title=f"job {res.job_id}: {res.state}", show_header=False)
+    for k, v in result_rows(res, rig, records, budget):
         t.add_row(k, v)
     return t
+
+
+def print_result(console: Console, res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
+                 budget: int | None = None) -> None:
+    """A table on a terminal; piped, one ``label: text`` line per row (a table as wide as its longest row
+    padded every line with blanks for a log or grep)."""
+    if console.is_terminal:
+        console.print(result_table(res, rig, records, budget))
+        return
+    console.print(f"job {res.job_id}: {res.state}", markup=False)
+    for k, v in result_rows(res, rig, records, budget):
+        console.print(f"  {k}: {v}" if k else f"  {' ' * len('outcome')}  {v}", markup=False)
 
 
 def about(what: str, value: str, exc: Exception) -> str:
@@ -193,7 +228,7 @@ def _vent_directly(session: zenoh.Session, keys: Keys, console: Console, why: st
 
 def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, rig: RigConfig,
            timeout_s: float | None = None, on_progress=None, run_dir: str = "",
-           stop: OwnerStop | None = None, updates=None) -> msg.JobResult:
+           stop: OwnerStop | None = None, updates=None, budget: int | None = None) -> msg.JobResult:
     """Print progress of ``job_id`` until its result arrives, and return the result.
 
     ``updates`` is a subscriber on optimizer/progress declared before the job was submitted (else one is
@@ -203,13 +238,14 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
     the rig is brought to rest by the job's end, or vented through the bridge when the optimizer does
     not answer the cancel, does not end the job within its rest time and CANCEL_GRACE_S, or a second
     signal comes.
-    ``on_progress(update)`` may return text shown at the end of each row (the demo's clock).
+    ``on_progress(update)`` may return text shown at the end of each row (the demo's clock); ``budget`` is the
+    job's actuation budget, when it has one (the summary says when it ended the job).
     """
     sub = updates if updates is not None else session.declare_subscriber(keys.optimizer_progress)
     presence = session.liveliness().declare_subscriber(keys.health("optimizer"))  # a crash mid-job ends the wait
     header = ["act", "step", "kind", "D", "mean mm", "max mm", "pressures kPa (" + ", ".join(rig.chamber_names) + ")"]
     console.print(PROGRESS_LEGEND)
-    console.print("  ".join(header), style="bold")
+    console.print(_columns(header), style="bold", markup=False)
     records: list[msg.JobProgress] = []  # the actuations seen: the summary's error at zero pressure
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     cancel_by = None  # when the cancelled job must have ended, else the bridge is asked to vent
@@ -217,7 +253,7 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
     ask_at = time.monotonic()  # the status is asked at once: the job may have ended before `sub` was routed
 
     def ended(res: msg.JobResult) -> msg.JobResult:
-        console.print(result_table(res, rig, records))
+        print_result(console, res, rig, records, budget)
         return res
 
     try:
@@ -276,7 +312,7 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
                 return ended(update)
             records.append(update)
             extra = on_progress(update) if on_progress is not None else ""
-            console.print("  ".join(progress_row(update)) + (f"  {extra}" if extra else ""))
+            console.print(_columns(progress_row(update)) + (f"  {extra}" if extra else ""))
     finally:
         if updates is None:
             sub.undeclare()
@@ -349,8 +385,9 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
                     print(f"{prog}: the optimizer refused the job: {plain_reason(reply.reason)}", file=sys.stderr)
                     return stop.exit_code or 1
                 console.print(f"job {reply.job.job_id} accepted; run folder {reply.job.run_dir}")
+                budget = getattr(built["req"], "options", {}).get("max_actuations")
                 res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout,
-                             run_dir=reply.job.run_dir, stop=stop, updates=updates)
+                             run_dir=reply.job.run_dir, stop=stop, updates=updates, budget=budget)
             finally:
                 updates.undeclare()
             if stop.requested:  # the job ended (cancelled, the rig at rest) because this client was stopped

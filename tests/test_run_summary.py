@@ -4,6 +4,8 @@ a cancel. Pure functions over the job's result and the progress messages a clien
 
 from __future__ import annotations
 
+import io
+
 import msgspec
 from rich.console import Console
 
@@ -81,3 +83,27 @@ def test_a_target_error_names_the_file_once(tmp_path, monkeypatch):
         line = about("TARGET", "fake.ply", exc)
     assert line.startswith("TARGET fake.ply: ") and line.count("fake.ply") == 1, line
     assert about("TARGET", "dev_01", ValueError("no such body")) == "TARGET dev_01: no such body"
+
+
+def test_a_budget_that_ended_the_job_at_zero_is_not_called_the_best_the_pose_allows():
+    """`run dev_02 --max-actuations 3`: a plan at zero and two probes, then the budget: the job did not find
+    out whether zero is the best."""
+    res = _result(actuations=3, steps=1, a_opt_kpa=[0.0] * 4, mean_err_mm=4.37, max_err_mm=18.5,
+                  reason="actuation budget of 3 used")
+    records = [_progress(1, [0, 0, 0, 0], 4.37), _progress(2, [2, 0, 0, 0], 4.47), _progress(3, [0, 2, 0, 0], 4.50)]
+    lines = outcome_lines(res, records, budget=3)
+    assert len(lines) == 2 and lines[1].startswith("the budget of 3 actuations ended the job"), lines
+    assert "closest this pose allows" not in " ".join(lines)
+    assert "closest this pose allows" in outcome_lines(res, records, budget=10)[1]
+
+
+def test_piped_the_summary_is_one_line_per_row_without_padding():
+    """Piped, a rich table as wide as its longest row padded every line to ~300 columns."""
+    from optimizer_service.client import print_result
+
+    out = io.StringIO()
+    print_result(Console(file=out, width=1000), _result(), load_rig(), [_progress(1, [0, 0, 0, 0], 8.30)])
+    lines = out.getvalue().splitlines()
+    assert lines[0] == "job j1: done" and any(x.startswith("  the rig now: vented (vent requested") for x in lines), lines
+    assert "  outcome: at zero pressure: mean 8.30 mm, max 24.9 mm; at the end: mean 6.74 mm" in lines[-1], lines
+    assert all(line == line.rstrip() and "│" not in line for line in lines), lines
