@@ -163,15 +163,22 @@ def solve_main(argv: list[str] | None = None) -> int:
     model = ""
     if res.extra.get("model_solves"):
         model = f"; {res.extra['model_solves']} model solves, {res.extra['model_s']:.1f} s of them"
-    print(f"mannequin solve: {state} ({outcome.reason}) after {res.actuations} actuations, {res.steps} steps "
-          f"({res.broyden_steps} Broyden), {wall_s:.1f} s{model}", flush=True)
-    print(f"  a_opt: {a} kPa", flush=True)
+    print(f"mannequin solve: {state} ({outcome.reason}) after {res.actuations} actuations, {res.steps} descent "
+          f"steps, {wall_s:.1f} s{model}", flush=True)
+    print(f"  best pressures found: {a} kPa (the plant is left at rest)", flush=True)
     print(f"  error: mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.2f} mm under the {res.pose_mode} pose"
           f"{' (bound hit)' if res.pose_bound_hit else ''}; given frame: mean {res.given_frame.mean_err_mm:.2f} mm, "
           f"max {res.given_frame.max_err_mm:.2f} mm", flush=True)
     if reach is not None:
         print(f"  best reachable {reach.mean_err_mm:.2f} mm, reached {res.mean_err_mm:.2f} mm "
               f"({res.mean_err_mm / max(reach.mean_err_mm, 1e-9):.2f}x)", flush=True)
+    from optimizer_service.client import outcome_lines
+    from optimizer_service.report import job_result, progress_message
+
+    seen = [progress_message(rec, job_id="solve", stamp_ns=0) for rec in res.history]
+    for line in outcome_lines(job_result(res, job_id="solve", wall_s=wall_s, state=state), seen,
+                              args.max_actuations):
+        print(f"  {line}", flush=True)
     print(f"  report: {path}", flush=True)
     if registration is not None:
         print(f"  registration: {registration}", flush=True)
