@@ -100,6 +100,8 @@ def progress_row(p: msg.JobProgress) -> list[str]:
 
 PROGRESS_LEGEND = ("one row per actuation of the rig; D: the mean squared distance to the target the solver "
                    "lowers (mm²); mean, max: the skin's distance to the target")
+# how a job's reason says its actuation budget stopped it (optimizer_service.solvers: "actuation budget of N used")
+BUDGET_REASON = "actuation budget"
 # pressures within this of zero count as the rig at zero pressure (every solver's start, unless --initial)
 ZERO_KPA = 1e-6
 
@@ -132,7 +134,8 @@ def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress], budget: in
                      f"mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm (change of the mean "
                      f"{change:+.2f} mm{share})")
     if res.state == "done" and zero is not None and _at_zero(res.a_opt_kpa):
-        if budget is not None and res.actuations >= budget:
+        # the budget ended it only when the job says so: a solver may stop by itself on its last allowed actuation
+        if budget is not None and res.actuations >= budget and BUDGET_REASON in res.reason:
             lines.append(f"the budget of {budget} actuations ended the job before it found anything closer than zero "
                          "pressure; give it more (--max-actuations) to know whether zero is the best this pose allows")
             return lines

@@ -218,6 +218,14 @@ def check_size(path: str | Path, *, what: str = "vertices") -> None:
                                 "(decimate it first)")
 
 
+PLY_MAGIC = b"ply"  # the first line of every PLY file
+
+
+def _head(path: Path, n: int) -> bytes:
+    with open(path, "rb") as f:
+        return f.read(n)
+
+
 def load_mesh(path: str | Path, units: Units = "auto") -> Mesh:
     """Read a triangle mesh and return it in metres; GeometryError names the file and the problem."""
     import open3d as o3d
@@ -228,6 +236,9 @@ def load_mesh(path: str | Path, units: Units = "auto") -> Mesh:
     if not p.is_file():
         raise GeometryError(f"{p}: no such mesh file")
     check_size(p)
+    if p.suffix.lower() == ".ply" and _head(p, len(PLY_MAGIC)) != PLY_MAGIC:
+        # Open3D's PLY reader prints its own "RPly: Wrong magic number" on such a file, whatever the verbosity
+        raise GeometryError(f"{p}: not a PLY file (a PLY file begins with the line 'ply')")
     # Open3D prints a warning and returns an empty mesh on a bad file instead of raising.
     with o3d.utility.VerbosityContextManager(o3d.utility.VerbosityLevel.Error):
         m = o3d.io.read_triangle_mesh(str(p))

@@ -140,3 +140,16 @@ def test_calibrate_refuses_a_rig_folder_it_cannot_write_before_any_actuation(tmp
     assert err == (f"mannequin calibrate: --rig {rig}: the calibration is kept beside it as "
                    f"{tmp_path / 'ro' / 'copy.calibration.toml'}, but {tmp_path / 'ro'} is not writable; copy the "
                    "rig file to a folder you can write"), err
+
+
+def test_a_file_renamed_ply_is_refused_in_our_words_not_the_librarys(tmp_path, capfd):
+    """A non-mesh renamed `.ply` leaked Open3D's `RPly: Wrong magic number` beside our line."""
+    from shared.errors import GeometryError
+    from shared.geometry import load_mesh
+
+    fake = tmp_path / "notes.ply"
+    fake.write_text("shopping list\n")
+    with pytest.raises(GeometryError, match="not a PLY file"):
+        load_mesh(fake)
+    out, err = capfd.readouterr()
+    assert "RPly" not in out + err, out + err

@@ -95,6 +95,9 @@ def test_a_budget_that_ended_the_job_at_zero_is_not_called_the_best_the_pose_all
     assert len(lines) == 2 and lines[1].startswith("the budget of 3 actuations ended the job"), lines
     assert "closest this pose allows" not in " ".join(lines)
     assert "closest this pose allows" in outcome_lines(res, records, budget=10)[1]
+    # the solver stopped by itself on its last allowed actuation (seen: solve dev_02 --max-actuations 2)
+    own = msgspec.structs.replace(res, reason="predicted gain -1.82e-12 mm² below the noise floor 11.5 mm²")
+    assert "closest this pose allows" in outcome_lines(own, records, budget=3)[1]
 
 
 def test_piped_the_summary_is_one_line_per_row_without_padding():
