@@ -36,7 +36,8 @@ def solve_parser() -> argparse.ArgumentParser:
     p.add_argument("--rig", default=str(DEFAULT_RIG), help=RIG_HELP + ": the optimizer's model and limits")
     p.add_argument("--initial", type=pressures, metavar="KPA,KPA,...", default=None,
                    help="start pressures (default: all zero)")
-    p.add_argument("--max-steps", type=int_at_least(1), default=None, help="descent steps at most (default: the rig's [optimizer] max_steps)")
+    p.add_argument("--max-steps", type=int_at_least(1), default=None,
+                   help="descent steps at most (default: the rig's [optimizer] max_steps)")
     p.add_argument("--max-actuations", type=int_at_least(1), default=None, help="actuation budget (default: none)")
     p.add_argument("--pose-mode", choices=["free", "bounded", "fixed"], default=None,
                    help="target pose (default: the rig's)")

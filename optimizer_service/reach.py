@@ -301,8 +301,9 @@ def main(argv: list[str] | None = None) -> int:
     if unreachable:
         print("  where no pressure reaches the target:")
     for key, label in unreachable:
-        print(f"    {label:<44} {100 * z[key]['share']:5.1f} % of the samples, the target {z[key]['gap_mean_mm']:.1f} mm "
-              f"beyond it on average (at most {z[key]['gap_max_mm']:.1f} mm); error there {z[key]['error_mean_mm']:.1f} mm")
+        zone = z[key]
+        print(f"    {label:<44} {100 * zone['share']:5.1f} % of the samples, the target {zone['gap_mean_mm']:.1f} mm "
+              f"beyond it on average (at most {zone['gap_max_mm']:.1f} mm); error there {zone['error_mean_mm']:.1f} mm")
     print(f"  reachable samples: error mean {z['reachable']['error_mean_mm']:.2f} mm")
     print(f"  {res.model_solves} model solves, {res.wall_s:.0f} s; report: {path}"
           + ("" if args.no_figures else f" and {path.parent / 'reach.png'}"))

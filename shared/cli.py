@@ -86,11 +86,15 @@ def argparse_sentence(message: str) -> str:
 
 
 def one_line_error(self: argparse.ArgumentParser, message: str):
-    """Every parser's error: one line ``mannequin CMD: what is wrong``, exit 2 (argparse printed its usage block
-    first, and "error:" where the commands' own checks did not)."""
-    hint = f" (`{self.prog} --help` lists them)" if message.startswith(("unrecognized", "the following")) else ""
+    """Every parser's error: one line ``mannequin CMD: what is wrong`` and exit 2, as the commands' own checks say
+    it (argparse's own error prints the whole usage block and "error:")."""
+    hint = f" (`{self.prog} --help` shows the options)" if message.startswith(("unrecognized", "the following")) else ""
     print(f"{self.prog}: {argparse_sentence(message)}{hint}", file=sys.stderr)
     raise SystemExit(2)
+
+
+# Columns of a rich Console whose output is piped: wide enough that no line of ours wraps.
+PIPED_WIDTH = 1000
 
 
 def console(**kwargs):
@@ -102,10 +106,6 @@ def console(**kwargs):
     if sys.stdout.isatty():
         return Console(**kwargs)
     return Console(**{"width": PIPED_WIDTH, "soft_wrap": True, "color_system": None, "highlight": False} | kwargs)
-
-
-# Columns of a rich Console whose output is piped: wide enough that no line of ours wraps.
-PIPED_WIDTH = 1000
 
 
 def _plain_formatter(self):
