@@ -6,6 +6,7 @@ import argparse
 import json
 import sys
 
+from shared.config import RIG_HELP
 from shared.errors import MannequinError
 from shared.session import DEFAULT_ROUTER_ENDPOINT, make_zenoh_config, open_session
 from shared.lifecycle import stop_on_signals, wait_until_stopped
@@ -16,8 +17,22 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--config", "--zenoh-config", dest="config", metavar="FILE",
                    help="standard Zenoh JSON5 router config (e.g. deploy/zenoh/router.json5)")
     p.add_argument("--listen", metavar="ENDPOINT", action="append",
-                   help=f"endpoint to listen on (repeatable; default {DEFAULT_ROUTER_ENDPOINT} without --config)")
+                   help="endpoint to listen on (repeatable; default without --config: the rig file's first [zenoh] "
+                        f"connect endpoint, {DEFAULT_ROUTER_ENDPOINT} in the bundled rigs)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP + ": the router listens where its services connect")
     return p
+
+
+def listen_endpoints(args: argparse.Namespace) -> list[str] | None:
+    """Where the router listens: --listen, else the --config file's own (None), else the rig file's endpoint,
+    the one every other command connects to with the same rig file."""
+    from shared.config import load_rig
+
+    from .launcher import rig_endpoint
+
+    if args.listen:
+        return list(args.listen)
+    return None if args.config else [rig_endpoint(load_rig(args.rig))]
 
 
 def _listening(conf, listen: list[str] | None) -> list[str]:
@@ -34,7 +49,11 @@ def main(argv: list[str] | None = None) -> int:
     from .ports import clean_zenoh_error, explain_in_use
 
     args = build_parser().parse_args(argv)
-    listen = args.listen or (None if args.config else [DEFAULT_ROUTER_ENDPOINT])
+    try:
+        listen = listen_endpoints(args)
+    except MannequinError as exc:
+        print(f"mannequin router: {exc}", file=sys.stderr)
+        return 2
     try:
         conf = make_zenoh_config(config_file=args.config, mode="router", connect=None if args.config else [],
                                  listen=listen)

@@ -24,7 +24,8 @@ def build_parser(prog: str = "mannequin status") -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=_seconds, default=1.0, metavar="S",
                    help="seconds to wait for liveliness replies, 0.1..60")
     p.add_argument("--local-router", action="store_true",
-                   help=f"also run a router in-process on {DEFAULT_ROUTER_ENDPOINT} (when none is running)")
+                   help="also run a router in-process where the rig file's services connect (its first [zenoh] "
+                        f"connect endpoint, {DEFAULT_ROUTER_ENDPOINT} in the bundled rigs), when none is running")
     add_zenoh_arguments(p)
     return p
 
@@ -137,7 +138,9 @@ def main(argv: list[str] | None = None) -> int:
         rig = load_rig(args.rig)
         keys = Keys(rig.name)
         if args.local_router:
-            router = open_session(router_config())
+            from .launcher import rig_endpoint
+
+            router = open_session(router_config([rig_endpoint(rig)]))
         with ServiceSession("status", keys, zenoh_config_from_args(args, rig)) as s:
             names = [n for n in services_present(s.session, keys, args.timeout) if not _transient(n)]
             health = service_health(s.session, keys, names, max(args.timeout, 2.0))

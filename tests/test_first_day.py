@@ -153,3 +153,15 @@ def test_a_file_renamed_ply_is_refused_in_our_words_not_the_librarys(tmp_path, c
         load_mesh(fake)
     out, err = capfd.readouterr()
     assert "RPly" not in out + err, out + err
+
+
+def test_router_listens_where_the_rig_files_services_connect(tmp_path):
+    """The rig files say "the local router started by `mannequin up` / `mannequin router`": with a copy on its
+    own port, `router --rig copy.toml` listened on 7447 all the same."""
+    from deploy.router import build_parser, listen_endpoints
+
+    rig = str(_rig_copy(tmp_path))
+    assert listen_endpoints(build_parser().parse_args(["--rig", rig])) == ["tcp/127.0.0.1:7611"]
+    assert listen_endpoints(build_parser().parse_args(["--rig", rig, "--listen", "tcp/127.0.0.1:9"])) == \
+        ["tcp/127.0.0.1:9"]
+    assert listen_endpoints(build_parser().parse_args([])) == ["tcp/127.0.0.1:7447"]
