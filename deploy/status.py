@@ -16,6 +16,8 @@ from shared.session import (DEFAULT_ROUTER_ENDPOINT, ServiceSession, add_zenoh_a
                             query_until_routed, router_config, services_present, zenoh_config_from_args)
 
 KNOWN_SERVICES = ("sim", "bridge", "scanner", "optimizer")
+# what a present token without a status key is, in a word (a newcomer saw "up  launcher" unexplained)
+ROLES = {"launcher": "mannequin up, supervising the services"}
 
 
 def build_parser(prog: str = "mannequin status") -> argparse.ArgumentParser:
@@ -128,6 +130,8 @@ def report(names: list[str], rig: str, health: dict[str, str] | None = None, out
         line = f"  {mark}{service:<{width}}"
         if service in health:
             line += f"  {health[service]}"
+        elif service in names and service in ROLES:
+            line += f"  {ROLES[service]}"
         print(line.rstrip(), file=out)
 
 

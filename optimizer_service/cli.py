@@ -164,8 +164,8 @@ def solve_main(argv: list[str] | None = None) -> int:
     model = ""
     if res.extra.get("model_solves"):
         model = f"; {res.extra['model_solves']} model solves, {res.extra['model_s']:.1f} s of them"
-    print(f"mannequin solve: {state} ({outcome.reason}) after {res.actuations} actuations, {res.steps} descent "
-          f"steps, {wall_s:.1f} s{model}", flush=True)
+    print(f"mannequin solve: {state} ({outcome.reason}) after {res.actuations} actuation(s), {res.steps} descent "
+          f"step(s), {wall_s:.1f} s{model}", flush=True)
     print(f"  best pressures found: {a} kPa (the plant is left at rest)", flush=True)
     print(f"  error: mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.2f} mm under the {res.pose_mode} pose"
           f"{' (bound hit)' if res.pose_bound_hit else ''}; given frame: mean {res.given_frame.mean_err_mm:.2f} mm, "

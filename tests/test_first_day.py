@@ -165,3 +165,11 @@ def test_router_listens_where_the_rig_files_services_connect(tmp_path):
     assert listen_endpoints(build_parser().parse_args(["--rig", rig, "--listen", "tcp/127.0.0.1:9"])) == \
         ["tcp/127.0.0.1:9"]
     assert listen_endpoints(build_parser().parse_args([])) == ["tcp/127.0.0.1:7447"]
+
+
+def test_status_says_what_the_launcher_is():
+    from deploy.status import report
+
+    out = io.StringIO()
+    report(["bridge", "launcher"], "sim", {"bridge": "mode inactive"}, out=out)
+    assert "  up  launcher   mannequin up, supervising the services" in out.getvalue().splitlines(), out.getvalue()
