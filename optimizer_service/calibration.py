@@ -952,6 +952,7 @@ def main(argv: list[str] | None = None) -> int:
     # set-up errors (bad arguments, a rig file that does not load, refused data) are exit 2, before any actuation
     try:
         rig = load_rig(args.rig, calibration=True)
+        args.rig = str(Path(args.rig).expanduser().resolve())  # the files kept beside it are printed in full
         spec = args.plant or ("sim" if args.plant_rig else None)
         if args.plant_rig and spec != "sim":
             parser.error("--plant-rig is for the sim plant (an outside plant or the Zenoh rig brings its own physics)")
