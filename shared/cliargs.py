@@ -7,6 +7,7 @@ parses, so a negative number reaches these checks.)
 from __future__ import annotations
 
 import argparse
+import errno
 import tempfile
 from pathlib import Path
 
@@ -44,6 +45,7 @@ def writable_folder(folder: Path) -> str | None:
     try:
         with tempfile.TemporaryFile(dir=probe):
             pass
-    except OSError as exc:
-        return f"{probe} is not writable ({exc.strerror or exc})"
+    except OSError as exc:  # the reason when it tells more than "not writable" (a read-only or full disk)
+        why = "" if exc.errno in (errno.ENOENT, errno.EACCES, errno.EPERM) else f" ({exc.strerror or exc})"
+        return f"{probe} is not writable{why}"
     return None
