@@ -40,6 +40,7 @@ from shared.session import DEFAULT_ROUTER_ENDPOINT, ServiceSession, make_zenoh_c
 
 VIRTUAL_SERVICES = ("sim", "bridge", "scanner", "optimizer")
 EXIT_INTERRUPTED = 128 + signal.SIGINT  # 130
+BRIDGE_ASK_S = 1.0  # how often `up` asks a bridge that is up whether it has its device yet
 REAL_SERVICES = ("bridge", "scanner", "optimizer")
 
 
@@ -111,6 +112,17 @@ def rig_endpoint(rig: RigConfig) -> str:
     if not rig.zenoh.config and rig.zenoh.connect:
         return rig.zenoh.connect[0]
     return DEFAULT_ROUTER_ENDPOINT
+
+
+def bridge_pending(info: dict | None) -> str | None:
+    """What the bridge still waits for before it drives the rig, from its status info (None: its handshake with
+    the device is done). ``mannequin up`` says ready only then: a bridge process that is up may still be
+    waiting for its device."""
+    if info is None:
+        return "its status query got no answer yet"
+    if info.get("mode") == "unconfigured":  # no link, or the handshake (HELLO, INFO, CONFIG) not finished
+        return info.get("waiting") or "the handshake with its device has not finished"
+    return None
 
 
 def load_stack_file(path: str | Path) -> list[ServiceSpec]:
@@ -317,6 +329,22 @@ class Stack:
         """Services whose liveliness token is present right now."""
         with self._lock:
             return set(self._alive)
+
+    def service_status(self, name: str, timeout_s: float = 2.0) -> dict | None:
+        """The status info a service answers on its status key (``bridge_status`` ...), None without an answer."""
+        from shared import messages as msg
+        from shared.errors import PayloadError
+
+        key = getattr(self.keys, f"{name}_status", None)
+        if self._watch is None or key is None:
+            return None
+        for reply in self._watch.session.get(key, timeout=timeout_s):
+            if reply.ok is not None:
+                try:
+                    return msg.decode(reply.ok.payload.to_bytes(), msg.ServiceStatus).info
+                except PayloadError:
+                    return None
+        return None
 
     def wait(self, timeout_s: float | None = None) -> bool:
         """Block until stop() is called (e.g. from a signal handler); True if it was."""
@@ -564,14 +592,21 @@ def main(argv: list[str] | None = None) -> int:
     print(f"mannequin up: starting {names}; logs in {stack.log_dir}", flush=True)
     deadline = time.monotonic() + args.ready_timeout
     announced = False
+    pending: str | None = None
+    next_ask = 0.0
     while not stop.wait(0.2):
         if not announced and stack.wait_ready(0):
-            print(f"mannequin up: ready, {len(stack.specs)} service(s) ({names}) on {stack.endpoint}", flush=True)
-            announced = True
-        elif not announced and time.monotonic() > deadline:
+            if "bridge" in stack.states() and time.monotonic() >= next_ask:  # ready once it has its device too
+                next_ask = time.monotonic() + BRIDGE_ASK_S
+                pending = bridge_pending(stack.service_status("bridge"))
+            if pending is None:
+                print(f"mannequin up: ready, {len(stack.specs)} service(s) ({names}) on {stack.endpoint}", flush=True)
+                announced = True
+        if not announced and time.monotonic() > deadline:
             waiting = [n for n, st in stack.states().items() if st.state != "ready"]
-            print(f"mannequin up: not ready after {args.ready_timeout:.0f} s: still waiting for "
-                  f"{', '.join(waiting)}", file=sys.stderr, flush=True)
+            what = ", ".join(waiting) if waiting else f"the bridge ({pending})"
+            print(f"mannequin up: not ready after {args.ready_timeout:.0f} s: still waiting for {what}",
+                  file=sys.stderr, flush=True)
             announced = True  # keep supervising; say it once
     print("mannequin up: stopping", flush=True)
     stack.stop()

@@ -242,3 +242,15 @@ def test_a_killed_service_takes_what_it_left_in_its_group_with_it_before_the_res
         second = starts(st)[1]
         assert pid_alive(second["pid"]) and pid_alive(second["grandchild"])  # the new one is left alone
     assert not pid_alive(second["pid"]) and not pid_alive(second["grandchild"])
+
+
+def test_up_is_ready_only_once_the_bridge_has_its_device():
+    """`up` said `ready` while the bridge still waited for its handshake (issue 29.4)."""
+    from deploy.launcher import bridge_pending
+
+    waiting = "waiting for the device on /tmp/x/tty; trying every 0.5 s"
+    assert bridge_pending({"mode": "unconfigured", "waiting": waiting}) == waiting
+    assert bridge_pending({"mode": "unconfigured", "waiting": ""}) == "the handshake with its device has not finished"
+    assert bridge_pending(None) == "its status query got no answer yet"
+    for mode in ("inactive", "active", "fault", "estop"):  # linked: a fault is the status's to show
+        assert bridge_pending({"mode": mode, "waiting": ""}) is None
