@@ -9,22 +9,25 @@ from __future__ import annotations
 import argparse
 import sys
 
-from shared.config import load_rig
+from shared.config import RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
 from shared.session import (DEFAULT_ROUTER_ENDPOINT, ServiceSession, add_zenoh_arguments, open_session,
                             query_until_routed, router_config, services_present, zenoh_config_from_args)
 
 KNOWN_SERVICES = ("sim", "bridge", "scanner", "optimizer")
+# what a present token without a status key is, in a word (a newcomer saw "up  launcher" unexplained)
+ROLES = {"launcher": "mannequin up, supervising the services"}
 
 
 def build_parser(prog: str = "mannequin status") -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--timeout", type=_seconds, default=1.0, metavar="S",
                    help="seconds to wait for liveliness replies, 0.1..60")
     p.add_argument("--local-router", action="store_true",
-                   help=f"also run a router in-process on {DEFAULT_ROUTER_ENDPOINT} (when none is running)")
+                   help="also run a router in-process where the rig file's services connect (its first [zenoh] "
+                        f"connect endpoint, {DEFAULT_ROUTER_ENDPOINT} in the bundled rigs), when none is running")
     add_zenoh_arguments(p)
     return p
 
@@ -52,6 +55,22 @@ STATUS_KEYS = {"sim": "sim_status", "bridge": "bridge_status", "scanner": "scann
                "optimizer": "optimizer_status"}
 
 
+def scanner_line(info: dict) -> str:
+    """The scanner's rate, what it skipped and its last error, marked as earlier when the source runs now
+    (a start-up error kept in the status while frames flow is history, not the scanner's state)."""
+    if info.get("watched") is False:  # the live cloud is processed only for a subscriber
+        rate = f"{info.get('rate_hz', 0):g} Hz, live cloud idle (no subscriber; captures answered)"
+    else:
+        rate = f"{info.get('rate_achieved_hz', 0):.1f}/{info.get('rate_hz', 0):g} Hz"
+    state = info.get("state", "")
+    line = f"{info.get('source')} at {rate}" + ("" if state in ("running", "") else f", source {state}")
+    if drops := info.get("drops", 0):
+        line += f", {drops} frames skipped to keep up (a newer frame came before one was processed)"
+    if last := info.get("last_error"):
+        line += f", earlier error (the source has run since): {last}" if state == "running" else f", last error: {last}"
+    return line
+
+
 def health_line(service: str, info: dict) -> str:
     """One line of what matters most about a service, from its status reply."""
     if service == "bridge":
@@ -60,13 +79,7 @@ def health_line(service: str, info: dict) -> str:
         line = f"mode {info.get('mode')}, faults {faults}, setpoint {[round(x, 2) for x in sp]} kPa"
         return line + (f" ({info['waiting']})" if info.get("waiting") else "")
     if service == "scanner":
-        if info.get("watched") is False:  # the live cloud is processed only for a subscriber
-            rate = f"{info.get('rate_hz', 0):g} Hz, live cloud idle (no subscriber; captures answered)"
-        else:
-            rate = f"{info.get('rate_achieved_hz', 0):.1f}/{info.get('rate_hz', 0):g} Hz"
-        return (f"{info.get('source')} at {rate}, "
-                f"drops {info.get('drops', 0)}" + (f", last error: {info['last_error']}" if info.get("last_error")
-                                                     else ""))
+        return scanner_line(info)
     if service == "sim":
         tp = info.get("true_pressure_kpa") or []
         return f"true pressure {[round(x, 2) for x in tp]} kPa, {info.get('solves', 0)} skin solves"
@@ -117,6 +130,8 @@ def report(names: list[str], rig: str, health: dict[str, str] | None = None, out
         line = f"  {mark}{service:<{width}}"
         if service in health:
             line += f"  {health[service]}"
+        elif service in names and service in ROLES:
+            line += f"  {ROLES[service]}"
         print(line.rstrip(), file=out)
 
 
@@ -127,7 +142,9 @@ def main(argv: list[str] | None = None) -> int:
         rig = load_rig(args.rig)
         keys = Keys(rig.name)
         if args.local_router:
-            router = open_session(router_config())
+            from .launcher import rig_endpoint
+
+            router = open_session(router_config([rig_endpoint(rig)]))
         with ServiceSession("status", keys, zenoh_config_from_args(args, rig)) as s:
             names = [n for n in services_present(s.session, keys, args.timeout) if not _transient(n)]
             health = service_health(s.session, keys, names, max(args.timeout, 2.0))

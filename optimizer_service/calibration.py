@@ -34,7 +34,8 @@ from typing import Callable
 import msgspec
 import numpy as np
 
-from shared.config import Calibration, RigConfig, calibration_path
+from shared.cliargs import writable_folder
+from shared.config import Calibration, RIG_HELP, RigConfig, calibration_path
 from shared.errors import MannequinError
 
 # prior 1-sigma (also the least-squares variable scale) and bounds, per parameter kind
@@ -913,7 +914,7 @@ def calibrate_parser():
                     "over Zenoh (mannequin up --rig FILE): each designed actuation is settled and scanned like a "
                     "job's, and the rig is vented at the end. Ctrl-C (SIGTERM, SIGHUP, the output closed) vents the "
                     "rig and leaves any existing calibration as it was (exit 128 + the signal: 130 for Ctrl-C).")
-    p.add_argument("--rig", default=str(DEFAULT_RIG), help="rig file (the model to calibrate, and its limits)")
+    p.add_argument("--rig", default=str(DEFAULT_RIG), help=RIG_HELP + ": the model to calibrate, and its limits")
     p.add_argument("--plant", default=None,
                    help="'zenoh' (the running rig, the default), 'sim' (in-process simulated rig, the default with "
                         "--plant-rig) or package.module:Class; none with only --from-runs")
@@ -951,6 +952,7 @@ def main(argv: list[str] | None = None) -> int:
     # set-up errors (bad arguments, a rig file that does not load, refused data) are exit 2, before any actuation
     try:
         rig = load_rig(args.rig, calibration=True)
+        args.rig = str(Path(args.rig).expanduser().resolve())  # the files kept beside it are printed in full
         spec = args.plant or ("sim" if args.plant_rig else None)
         if args.plant_rig and spec != "sim":
             parser.error("--plant-rig is for the sim plant (an outside plant or the Zenoh rig brings its own physics)")
@@ -960,6 +962,10 @@ def main(argv: list[str] | None = None) -> int:
             use_plant = True
         spec = spec or "zenoh"
         n_held = args.holdout if args.holdout is not None else max(2, n_fit // 3)
+        keep = calibration_path(args.rig)  # checked before the sequence: a calibration takes many actuations
+        if why := writable_folder(keep.parent):
+            raise MannequinError(f"--rig {args.rig}: the calibration is kept beside it as {keep}, but {why}; "
+                                 "copy the rig file to a folder you can write")
         n_samples = int(np.prod(rig.roi.sample_grid))
         fit_shots, held = [], []
         for d in args.from_runs:
@@ -972,7 +978,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"mannequin calibrate: refused: {exc} ({untouched})", file=sys.stderr)
         return 2
     except (MannequinError, ValueError, OSError) as exc:
-        print(f"mannequin calibrate: error: {exc}", file=sys.stderr)
+        print(f"mannequin calibrate: {exc}", file=sys.stderr)
         return 2
     plant_name = ""
     # Ctrl-C, SIGTERM, SIGHUP or the output closed during the sequence: finish the wait, vent, exit 128 + n

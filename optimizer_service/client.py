@@ -21,8 +21,8 @@ from rich.console import Console
 from rich.table import Table
 
 from shared import messages as msg
-from shared.cli import count, number
-from shared.config import RigConfig, load_rig
+from shared.cli import console as make_console, count, number
+from shared.config import RIG_HELP, RigConfig, load_rig
 from shared.errors import MannequinError, PayloadError, ServiceUnavailable
 from shared.keys import Keys
 from shared.lifecycle import OwnerStop
@@ -84,17 +84,84 @@ def request(session: zenoh.Session, keys: Keys, req, timeout_s: float = 30.0) ->
     return msg.decode(r.ok.payload.to_bytes(), msg.JobReply)
 
 
+# widths of the progress columns: act, step, kind, D, mean mm, max mm (then the pressures)
+PROGRESS_WIDTHS = (4, 4, 11, 8, 8, 7)
+
+
+def _columns(cells: list[str]) -> str:
+    """A progress row or its header, each column left-aligned at its width (a row starts with its number)."""
+    return "  ".join([f"{c:<{w}}" for c, w in zip(cells, PROGRESS_WIDTHS)] + cells[len(PROGRESS_WIDTHS):])
+
+
 def progress_row(p: msg.JobProgress) -> list[str]:
     return [str(p.actuation), str(p.step), p.kind, f"{p.D:.4g}", f"{p.mean_err_mm:.2f}", f"{p.max_err_mm:.1f}",
             " ".join(f"{x:5.2f}" for x in p.a_kpa)]
 
 
-def result_table(res: msg.JobResult, rig: RigConfig) -> Table:
-    t = Table(title=f"job {res.job_id}: {res.state}", show_header=False)
-    rows = [("solver", res.solver), ("actuations", str(res.actuations)),
-            ("steps (Broyden)", f"{res.steps} ({res.broyden_steps})")]
+PROGRESS_LEGEND = ("one row per actuation of the rig; D: the mean squared distance to the target the solver "
+                   "lowers (mm²); mean, max: the skin's distance to the target")
+# how a job's reason says its actuation budget stopped it (optimizer_service.solvers: "actuation budget of N used")
+BUDGET_REASON = "actuation budget"
+# pressures within this of zero count as the rig at zero pressure (every solver's start, unless --initial)
+ZERO_KPA = 1e-6
+
+
+def _at_zero(a_kpa) -> bool:
+    return bool(a_kpa) and all(abs(x) <= ZERO_KPA for x in a_kpa)
+
+
+def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress], budget: int | None = None) -> list[str]:
+    """What the job changed, in plain sentences, from its result and the actuations this client saw.
+
+    The error at zero pressure (the actuation that measured the rig there) beside the error at the end, and
+    the change; when the job ended done where it started, at zero pressure, a sentence saying that zero is
+    already the closest this pose allows, and what to try instead (or, when the job's actuation ``budget`` ended
+    it, that the budget did).
+    """
+    lines: list[str] = []
+    zero = next((r for r in records if _at_zero(r.a_kpa)), None)
+    if res.mean_err_mm is None:
+        return ["nothing was measured: no error to report"]
+    if zero is None:
+        first = records[0].a_kpa if records else None
+        lines.append("zero pressure was not measured by this job" + (
+            f" (its first actuation was at {', '.join(f'{x:.2f}' for x in first)} kPa)" if first else "")
+            + f"; at the end: mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm")
+    else:
+        change = res.mean_err_mm - zero.mean_err_mm
+        share = f", {change / zero.mean_err_mm * 100:+.0f} %" if zero.mean_err_mm > 0 else ""
+        lines.append(f"at zero pressure: mean {zero.mean_err_mm:.2f} mm, max {zero.max_err_mm:.1f} mm; at the end: "
+                     f"mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm (change of the mean "
+                     f"{change:+.2f} mm{share})")
+    if res.state == "done" and zero is not None and _at_zero(res.a_opt_kpa):
+        # the budget ended it only when the job says so: a solver may stop by itself on its last allowed actuation
+        if budget is not None and res.actuations >= budget and BUDGET_REASON in res.reason:
+            lines.append(f"the budget of {budget} actuations ended the job before it found anything closer than zero "
+                         "pressure; give it more (--max-actuations) to know whether zero is the best this pose allows")
+            return lines
+        if res.pose_mode == "free":
+            instead = ("try another body, or `mannequin reach TARGET` to see where the error lies (beyond full "
+                       "inflation, off the core, inside it)")
+        else:
+            instead = (f"try `--pose-mode free` (the {res.pose_mode} pose kept the target"
+                       f"{' at its bound' if res.pose_bound_hit else ' near where it was given'}), another body, "
+                       "or `mannequin reach TARGET` to see where the error lies")
+        lines.append("zero pressure is already the closest this pose allows: no pressure the job tried or predicted "
+                     f"brought the skin nearer to the target; {instead}")
+    return lines
+
+
+def result_rows(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
+                budget: int | None = None) -> list[tuple[str, str]]:
+    """The job's summary as (label, text) rows: what it found, the error at zero pressure and at the end, the
+    rig's state now. A row with an empty label continues the one before."""
+    steps = f"{res.steps}" + (f" ({res.broyden_steps} of them without new probes)" if res.broyden_steps else "")
+    rows = [("solver", res.solver), ("actuations", str(res.actuations)), ("descent steps", steps)]
     if res.a_opt_kpa:
-        rows.append(("pressures kPa", ", ".join(f"{n} {x:.2f}" for n, x in zip(rig.chamber_names, res.a_opt_kpa))))
+        # every job ends with the rig brought to rest: these are what was found, not what the rig holds
+        label = "best pressures found" if res.state == "done" else f"best pressures before it {res.state}"
+        rows.append((f"{label}, kPa", ", ".join(f"{n} {x:.2f}" for n, x in zip(rig.chamber_names, res.a_opt_kpa))))
+    rows.append(("the rig now", res.rest or "not reported by the optimizer (`mannequin status` shows the bridge)"))
     if res.mean_err_mm is not None:
         rows += [("mean / max error", f"{res.mean_err_mm:.2f} / {res.max_err_mm:.1f} mm (pose {res.pose_mode}"
                                       f"{', bound hit' if res.pose_bound_hit else ''})"),
@@ -104,10 +171,41 @@ def result_table(res: msg.JobResult, rig: RigConfig) -> Table:
                                            f"{res.mean_err_mm:.2f} mm"))
     rows += [("wall time", f"{res.wall_s:.0f} s"), ("run folder", res.run_dir)]
     if res.reason:
-        rows.append(("note", res.reason))
-    for k, v in rows:
+        rows.append(("why it stopped", res.reason))
+    outcome = outcome_lines(res, list(records), budget)
+    rows += [("outcome" if i == 0 else "", line) for i, line in enumerate(outcome)]
+    return rows
+
+
+def result_table(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
+                 budget: int | None = None) -> Table:
+    """The summary as a table, for a terminal."""
+    t = Table(title=f"job {res.job_id}: {res.state}", show_header=False)
+    for k, v in result_rows(res, rig, records, budget):
         t.add_row(k, v)
     return t
+
+
+def print_result(console: Console, res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
+                 budget: int | None = None) -> None:
+    """A table on a terminal; piped, one ``label: text`` line per row (a table as wide as its longest row
+    padded every line with blanks for a log or grep)."""
+    if console.is_terminal:
+        console.print(result_table(res, rig, records, budget))
+        return
+    console.print(f"job {res.job_id}: {res.state}", markup=False)
+    for k, v in result_rows(res, rig, records, budget):
+        console.print(f"  {k}: {v}" if k else f"  {' ' * len('outcome')}  {v}", markup=False)
+
+
+def about(what: str, value: str, exc: Exception) -> str:
+    """``WHAT VALUE: why``, the value said once: a loader's error that already begins with it is not prefixed
+    with it again ("TARGET x.ply: x.ply: vertices hold NaN" read twice)."""
+    why = str(exc)
+    for said in {value, str(Path(value).expanduser().resolve())}:
+        if why.startswith(f"{said}: "):
+            why = why[len(said) + 2:]
+    return f"{what} {value}: {why}"
 
 
 def _job_status(session: zenoh.Session, keys: Keys, job_id: str) -> msg.JobReply:
@@ -133,7 +231,7 @@ def _vent_directly(session: zenoh.Session, keys: Keys, console: Console, why: st
 
 def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, rig: RigConfig,
            timeout_s: float | None = None, on_progress=None, run_dir: str = "",
-           stop: OwnerStop | None = None, updates=None) -> msg.JobResult:
+           stop: OwnerStop | None = None, updates=None, budget: int | None = None) -> msg.JobResult:
     """Print progress of ``job_id`` until its result arrives, and return the result.
 
     ``updates`` is a subscriber on optimizer/progress declared before the job was submitted (else one is
@@ -143,19 +241,22 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
     the rig is brought to rest by the job's end, or vented through the bridge when the optimizer does
     not answer the cancel, does not end the job within its rest time and CANCEL_GRACE_S, or a second
     signal comes.
-    ``on_progress(update)`` may return text shown at the end of each row (the demo's clock).
+    ``on_progress(update)`` may return text shown at the end of each row (the demo's clock); ``budget`` is the
+    job's actuation budget, when it has one (the summary says when it ended the job).
     """
     sub = updates if updates is not None else session.declare_subscriber(keys.optimizer_progress)
     presence = session.liveliness().declare_subscriber(keys.health("optimizer"))  # a crash mid-job ends the wait
     header = ["act", "step", "kind", "D", "mean mm", "max mm", "pressures kPa (" + ", ".join(rig.chamber_names) + ")"]
-    console.print("  ".join(header), style="bold")
+    console.print(PROGRESS_LEGEND)
+    console.print(_columns(header), style="bold", markup=False)
+    records: list[msg.JobProgress] = []  # the actuations seen: the summary's error at zero pressure
     deadline = None if timeout_s is None else time.monotonic() + timeout_s
     cancel_by = None  # when the cancelled job must have ended, else the bridge is asked to vent
     vented = False
     ask_at = time.monotonic()  # the status is asked at once: the job may have ended before `sub` was routed
 
     def ended(res: msg.JobResult) -> msg.JobResult:
-        console.print(result_table(res, rig))
+        print_result(console, res, rig, records, budget)
         return res
 
     try:
@@ -212,8 +313,9 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
                 continue
             if isinstance(update, msg.JobResult):
                 return ended(update)
+            records.append(update)
             extra = on_progress(update) if on_progress is not None else ""
-            console.print("  ".join(progress_row(update)) + (f"  {extra}" if extra else ""))
+            console.print(_columns(progress_row(update)) + (f"  {extra}" if extra else ""))
     finally:
         if updates is None:
             sub.undeclare()
@@ -223,7 +325,7 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
 def _parser(prog: str, what: str, metavar: str, description: str, what_help: str) -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog=prog, description=description)
     p.add_argument(what, metavar=metavar, help=what_help)
-    p.add_argument("--rig", metavar="FILE", help="rig config (default deploy/rigs/sim.toml)")
+    p.add_argument("--rig", metavar="FILE", help=RIG_HELP)
     p.add_argument("--timeout", type=number(0.0, above=True, what="seconds"), default=None, metavar="S",
                    help="give up following the job after this many seconds (default: until its result)")
     add_zenoh_arguments(p)
@@ -239,7 +341,7 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
     From the submit on, this client owns the job: SIGINT, SIGTERM, SIGHUP or its output closed cancel
     it and the exit status says which (``OwnerStop.exit_code``: 130, 143, 129, 141).
     """
-    console = Console()
+    console = make_console()
     try:
         rig = load_rig(args.rig)
         if precheck is not None:
@@ -286,8 +388,9 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
                     print(f"{prog}: the optimizer refused the job: {plain_reason(reply.reason)}", file=sys.stderr)
                     return stop.exit_code or 1
                 console.print(f"job {reply.job.job_id} accepted; run folder {reply.job.run_dir}")
+                budget = getattr(built["req"], "options", {}).get("max_actuations")
                 res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout,
-                             run_dir=reply.job.run_dir, stop=stop, updates=updates)
+                             run_dir=reply.job.run_dir, stop=stop, updates=updates, budget=budget)
             finally:
                 updates.undeclare()
             if stop.requested:  # the job ended (cancelled, the rig at rest) because this client was stopped
@@ -329,7 +432,7 @@ def run_main(argv: list[str] | None = None) -> int:
         try:
             resolve_target(args.target)
         except MannequinError as exc:
-            raise UsageError(f"TARGET {args.target}: {exc}") from None
+            raise UsageError(about("TARGET", args.target, exc)) from None
         if args.initial is not None:
             try:
                 rig.check_pressures(args.initial, what="--initial")
@@ -340,7 +443,7 @@ def run_main(argv: list[str] | None = None) -> int:
         try:
             loaded = load_target(args.target, rig, units=args.units, full_body=args.full_body)
         except MannequinError as exc:
-            raise UsageError(f"TARGET {args.target}: {exc}") from None
+            raise UsageError(about("TARGET", args.target, exc)) from None
         for note in loaded.notices:
             print(f"mannequin run: {note}", flush=True)
         initial = None

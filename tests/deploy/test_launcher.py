@@ -6,6 +6,7 @@ import io
 import os
 import signal
 import threading
+from pathlib import Path
 
 import pytest
 
@@ -48,7 +49,8 @@ def test_services_of_virtual_and_real_rigs():
         service_names(lab, ["sim"])
     specs = default_services(sim, "r.toml", "tcp/127.0.0.1:7999", only=["bridge"])
     assert [s.name for s in specs] == ["bridge"]
-    assert specs[0].argv[-5:] == ("bridge", "--rig", "r.toml", "--connect", "tcp/127.0.0.1:7999")
+    # the rig file as an absolute path: the children run in the project's folder, not the caller's
+    assert specs[0].argv[-5:] == ("bridge", "--rig", str(Path("r.toml").resolve()), "--connect", "tcp/127.0.0.1:7999")
     secure = default_services(lab, "r.toml", "ignored", zenoh_config="deploy/zenoh/client-tls.json5")
     assert all(s.argv[-2:] == ("--zenoh-config", "deploy/zenoh/client-tls.json5") for s in secure)
 
@@ -152,7 +154,7 @@ def test_mannequin_up_cli_supervises_and_stops_on_sigint(tmp_path):
         pids = [r["pid"] for r in recs] + [r["grandchild"] for r in recs]
         assert len(pids) == 4 and all(pid_alive(p) for p in pids)
         up.popen.send_signal(signal.SIGINT)  # the launcher only, as a terminal's Ctrl-C would reach it
-        assert up.popen.wait(30) == 0, up.output
+        assert up.popen.wait(30) == 128 + signal.SIGINT, up.output  # 130, as demo and run end on Ctrl-C
     finally:
         up.stop()
     assert "mannequin up: stopped" in up.output
@@ -240,3 +242,15 @@ def test_a_killed_service_takes_what_it_left_in_its_group_with_it_before_the_res
         second = starts(st)[1]
         assert pid_alive(second["pid"]) and pid_alive(second["grandchild"])  # the new one is left alone
     assert not pid_alive(second["pid"]) and not pid_alive(second["grandchild"])
+
+
+def test_up_is_ready_only_once_the_bridge_has_its_device():
+    """`up` said `ready` while the bridge still waited for its handshake (issue 29.4)."""
+    from deploy.launcher import bridge_pending
+
+    waiting = "waiting for the device on /tmp/x/tty; trying every 0.5 s"
+    assert bridge_pending({"mode": "unconfigured", "waiting": waiting}) == waiting
+    assert bridge_pending({"mode": "unconfigured", "waiting": ""}) == "the handshake with its device has not finished"
+    assert bridge_pending(None) == "its status query got no answer yet"
+    for mode in ("inactive", "active", "fault", "estop"):  # linked: a fault is the status's to show
+        assert bridge_pending({"mode": mode, "waiting": ""}) is None
