@@ -137,10 +137,13 @@ def _real_stack(netlab, tmp_path, *, acl: bool, job: bool = False) -> str:
 
     names = SERVICES
     rig = _rig_copy(tmp_path)
-    if job:  # only the skin's settling lag runs faster (as in tests/e2e): a job in under a minute
-        text = rig.read_text()
-        assert "[simulation]\ntime_scale = 1.0" in text
-        rig.write_text(text.replace("[simulation]\ntime_scale = 1.0", "[simulation]\ntime_scale = 8.0"))
+    text = rig.read_text()
+    assert "[simulation]\ntime_scale = 1.0" in text
+    # the networks are tested here, not the skin: the e2e tests' coarser skin (600 nodes) spares the sim and
+    # the optimizer most of the shipped one's solving; with a job, only the skin's settling lag runs faster
+    # (as in tests/e2e): a job in under a minute
+    rig.write_text(text.replace("[simulation]\ntime_scale = 1.0",
+                                f"[simulation]\nnodes = 600\ntime_scale = {8.0 if job else 1.0}"))
     ep = f"tcp/{ROUTER}:7447"
     hosts = {"router": "r", "sim": "a", "bridge": "a", "scanner": "b", "optimizer": "b", "monitor": "c"}
     where = lambda name: ["ip", "netns", "exec", netlab.ns[hosts[name]]]  # noqa: E731
