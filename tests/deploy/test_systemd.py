@@ -70,3 +70,29 @@ def test_the_bridge_may_raise_its_loop_to_real_time_and_the_optimizer_runs_below
     assert bridge["CPUSchedulingPolicy"] == "other" and int(bridge["Nice"]) < 0  # real time: the loop thread only
     optimizer = _unit(UNITS / "mannequin@optimizer.service.d" / "priority.conf")["Service"]
     assert optimizer["CPUSchedulingPolicy"] == "batch" and 0 < int(optimizer["Nice"]) <= priority.BACKGROUND_NICE
+
+
+def _environment(path: Path) -> dict[str, str]:
+    """Every ``Environment=NAME=VALUE`` of a unit (configparser keeps only the last of repeated keys)."""
+    env = {}
+    for line in path.read_text().splitlines():
+        if line.startswith("Environment="):
+            for item in shlex.split(line.partition("=")[2]):
+                name, _, value = item.partition("=")
+                env[name] = value
+    return env
+
+
+def test_the_units_that_run_the_optimizer_give_its_run_folders_a_writable_home(monkeypatch):
+    """The service user has no home (useradd -r) and ProtectHome=yes hides /home: the default run folder
+    ~/.local/share/mannequin/runs could not be made and the optimizer exited 1 at every start."""
+    from shared.config import user_runs_dir
+
+    for name in ("mannequin@.service", "mannequin-stack.service"):  # %i is optimizer too; up runs it
+        service = _unit(UNITS / name)["Service"]
+        assert service["ProtectHome"] == "yes" and service["User"] == "mannequin", name
+        state = Path("/var/lib") / service["StateDirectory"]  # made and owned by User= before ExecStart
+        env = _environment(UNITS / name)
+        assert "XDG_DATA_HOME" in env, f"{name}: run folders would go to the service user's missing home"
+        monkeypatch.setenv("XDG_DATA_HOME", env["XDG_DATA_HOME"])
+        assert user_runs_dir().is_relative_to(state), (name, user_runs_dir())
