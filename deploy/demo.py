@@ -25,6 +25,7 @@ from rich.table import Table
 
 from shared import messages as msg
 from shared.cli import count, number, unwritable
+from shared.cliargs import run_folder_problem
 from shared.config import DEFAULT_RIG, RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.keys import Keys
@@ -201,6 +202,8 @@ def main(argv: list[str] | None = None) -> int:
         rig = load_rig(args.rig)
         if not rig.rig.virtual:
             raise MannequinError(f"--rig {args.rig}: the demo runs a virtual rig; use `mannequin up` + `mannequin run`")
+        if problem := run_folder_problem(rig):  # the optimizer would die at start and the stack never come up
+            raise MannequinError(problem)
         try:
             loaded = load_target(args.target, rig)
         except MannequinError as exc:

@@ -33,6 +33,7 @@ from typing import IO, Iterable, Sequence
 import zenoh
 
 from shared.cli import count, number, unwritable
+from shared.cliargs import run_folder_problem
 from shared.config import DEFAULT_RIG, RIG_HELP, RigConfig, load_rig
 from shared.errors import ConfigError, MannequinError
 from shared.keys import Keys
@@ -554,6 +555,9 @@ def stack_from_args(args: argparse.Namespace) -> Stack:
         if unknown:
             raise ConfigError(f"--only: {', '.join(unknown)} not in {args.stack}")
         services = [s for s in services if s.name in only]
+    # the rig's optimizer makes its run root at start: one it cannot write would only crash and be restarted
+    if services is None and "optimizer" in service_names(rig, only) and (problem := run_folder_problem(rig)):
+        raise ConfigError(problem)
     return Stack(rig, rig_path=args.rig, only=only, endpoint=args.endpoint or rig_endpoint(rig), router=args.router,
                  router_config_file=args.router_config, zenoh_config=args.zenoh_config, services=services,
                  log_dir=args.log_dir, policy=policy, grace_s=args.grace,

@@ -21,6 +21,7 @@ import msgspec
 import zenoh
 
 from shared import messages as msg, priority
+from shared.cliargs import run_folder_problem
 from shared.config import DEFAULT_RIG, RIG_HELP, RigConfig, load_rig, with_calibration
 from shared.errors import ConfigError, GeometryError, MannequinError, PayloadError
 from shared.files import write_atomic
@@ -331,7 +332,10 @@ def main(argv: list[str] | None = None) -> int:
         except ConfigError as exc:  # said now; every job that plans on the model is refused with it
             print(f"mannequin optimizer: {exc}: jobs that plan on the skin model are refused until it loads",
                   file=sys.stderr, flush=True)
-        run_root = Path(args.runs).expanduser().resolve() if args.runs else rig.runs_dir(rig.jobs.run_dir)
+        given = Path(args.runs).expanduser().resolve() if args.runs else None
+        if problem := run_folder_problem(rig, given, option="--runs"):  # not a bare [Errno 13] from mkdir
+            raise ConfigError(problem)
+        run_root = given or rig.runs_dir(rig.jobs.run_dir)
         run_root.mkdir(parents=True, exist_ok=True)
         ss = ServiceSession(SERVICE, Keys(rig.name), zenoh_config_from_args(args, rig))
         service = OptimizerService(rig, ss, run_root)

@@ -88,6 +88,41 @@ def test_a_folder_root_may_not_write_is_refused_before_the_work():
     assert writable_folder(Path("/tmp")) is None
 
 
+@pytest.mark.parametrize("prog", ["up", "demo", "optimizer"])
+def test_a_data_folder_that_cannot_be_written_is_one_line_before_any_service_starts(prog, monkeypatch, capsys):
+    """With HOME unwritable the optimizer died at start with a bare `[Errno 13] Permission denied`, `up`
+    restarted it five times and `demo` waited 180 s to say only `the stack did not come up`."""
+    from deploy import demo, launcher
+    from optimizer_service import service
+
+    monkeypatch.setenv("XDG_DATA_HOME", "/proc/mannequin-test-data")  # root may not write there either
+
+    def started(_stack):
+        raise AssertionError("a stack was started")
+
+    monkeypatch.setattr(launcher.Stack, "start", started)  # demo's Stack too
+    code = {"up": launcher.main, "demo": demo.main, "optimizer": service.main}[prog]([])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"mannequin {prog}: run folders go to /proc/mannequin-test-data/mannequin/runs "
+                               "(the per-user data folder): /proc is not writable; "), lines
+    assert "set [jobs] run_dir in the rig file" in lines[0] and "set XDG_DATA_HOME" in lines[0], lines
+    assert ("give --runs DIR" in lines[0]) == (prog == "optimizer"), lines
+    assert code == (1 if prog == "optimizer" else 2)  # the service's start-up errors are 1, a command's are 2
+
+
+def test_a_run_folder_problem_names_what_moves_that_folder(tmp_path):
+    from shared.cliargs import run_folder_problem
+
+    own = load_rig(_rig_copy(tmp_path, extra='\n[jobs]\nrun_dir = "/proc/mannequin-runs"\n'))
+    said = run_folder_problem(own)
+    assert said.startswith("run folders go to /proc/mannequin-runs (the rig file's [jobs] run_dir)"), said
+    assert "XDG_DATA_HOME" not in said, said  # it does not move a folder the rig file names
+    given = run_folder_problem(own, Path("/proc/x"), option="--runs")
+    assert given == "--runs /proc/x: /proc is not writable; another --runs", given
+    assert run_folder_problem(own, tmp_path / "runs", option="--runs") is None
+
+
 def test_piped_output_is_neither_wrapped_nor_coloured(monkeypatch):
     """Piped, rich wrapped at 80 columns: table rows and the printed `mannequin resume ...` broke."""
     out = io.StringIO()
