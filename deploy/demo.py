@@ -280,7 +280,7 @@ def main(argv: list[str] | None = None) -> int:
 
                 try:
                     res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout,
-                                 on_progress=on_progress, stop=stop, updates=updates, budget=args.max_actuations)
+                                 on_progress=on_progress, stop=stop, updates=updates)
                 finally:
                     updates.undeclare()
                 stop.interrupt = True

@@ -21,6 +21,13 @@ from shared.registry import SOLVERS
 from optimizer_service.targets import resolve_target  # noqa: E402,F401  (moved; importers may still use it here)
 
 
+def found_line(chamber_names, a_kpa, rest: str) -> str:
+    """What the solve found and the state its plant was left in, as the drive said it (``Outcome.rest``): a
+    real rig's rest may be ``unknown: ...``, never to be printed as an all-clear."""
+    a = ", ".join(f"{n} {x:.2f}" for n, x in zip(chamber_names, a_kpa))
+    return f"best pressures found: {a} kPa; the plant now: {rest}"
+
+
 def solve_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="mannequin solve",
@@ -160,13 +167,12 @@ def solve_main(argv: list[str] | None = None) -> int:
     except OSError as exc:
         print(f"mannequin solve: cannot write the report to {out}: {exc}", file=sys.stderr)
         return 1
-    a = ", ".join(f"{n} {x:.2f}" for n, x in zip(rig.chamber_names, res.a_opt_kpa))
     model = ""
     if res.extra.get("model_solves"):
         model = f"; {res.extra['model_solves']} model solves, {res.extra['model_s']:.1f} s of them"
     print(f"mannequin solve: {state} ({outcome.reason}) after {res.actuations} actuation(s), {res.steps} descent "
           f"step(s), {wall_s:.1f} s{model}", flush=True)
-    print(f"  best pressures found: {a} kPa (the plant is left at rest)", flush=True)
+    print(f"  {found_line(rig.chamber_names, res.a_opt_kpa, outcome.rest)}", flush=True)
     print(f"  error: mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.2f} mm under the {res.pose_mode} pose"
           f"{' (bound hit)' if res.pose_bound_hit else ''}; given frame: mean {res.given_frame.mean_err_mm:.2f} mm, "
           f"max {res.given_frame.max_err_mm:.2f} mm", flush=True)
@@ -177,8 +183,7 @@ def solve_main(argv: list[str] | None = None) -> int:
     from optimizer_service.report import job_result, progress_message
 
     seen = [progress_message(rec, job_id="solve", stamp_ns=0) for rec in res.history]
-    for line in outcome_lines(job_result(res, job_id="solve", wall_s=wall_s, state=state), seen,
-                              args.max_actuations):
+    for line in outcome_lines(job_result(res, job_id="solve", wall_s=wall_s, state=state), seen):
         print(f"  {line}", flush=True)
     print(f"  report: {path}", flush=True)
     if registration is not None:

@@ -100,8 +100,9 @@ def progress_row(p: msg.JobProgress) -> list[str]:
 
 PROGRESS_LEGEND = ("one row per actuation of the rig; D: the mean squared distance to the target the solver "
                    "lowers (mm²); mean, max: the skin's distance to the target")
-# how a job's reason says its actuation budget stopped it (optimizer_service.solvers: "actuation budget of N used")
-BUDGET_REASON = "actuation budget"
+# how a job's reason says its actuation budget stopped it (optimizer_service.solvers: "actuation budget of N used");
+# the reason alone says it: a resumed job's client never saw the budget it was submitted with
+BUDGET_REASON = re.compile(r"actuation budget of (\d+) used")
 # pressures within this of zero count as the rig at zero pressure (every solver's start, unless --initial)
 ZERO_KPA = 1e-6
 
@@ -110,13 +111,13 @@ def _at_zero(a_kpa) -> bool:
     return bool(a_kpa) and all(abs(x) <= ZERO_KPA for x in a_kpa)
 
 
-def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress], budget: int | None = None) -> list[str]:
+def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress]) -> list[str]:
     """What the job changed, in plain sentences, from its result and the actuations this client saw.
 
     The error at zero pressure (the actuation that measured the rig there) beside the error at the end, and
     the change; when the job ended done where it started, at zero pressure, a sentence saying that zero is
-    already the closest this pose allows, and what to try instead (or, when the job's actuation ``budget`` ended
-    it, that the budget did).
+    already the closest this pose allows, and what to try instead (or, when the job's reason says its actuation
+    budget ended it, that the budget did).
     """
     lines: list[str] = []
     zero = next((r for r in records if _at_zero(r.a_kpa)), None)
@@ -124,7 +125,7 @@ def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress], budget: in
         return ["nothing was measured: no error to report"]
     if zero is None:
         first = records[0].a_kpa if records else None
-        lines.append("zero pressure was not measured by this job" + (
+        lines.append("zero pressure was not seen by this client" + (
             f" (its first actuation was at {', '.join(f'{x:.2f}' for x in first)} kPa)" if first else "")
             + f"; at the end: mean {res.mean_err_mm:.2f} mm, max {res.max_err_mm:.1f} mm")
     else:
@@ -135,9 +136,9 @@ def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress], budget: in
                      f"{change:+.2f} mm{share})")
     if res.state == "done" and zero is not None and _at_zero(res.a_opt_kpa):
         # the budget ended it only when the job says so: a solver may stop by itself on its last allowed actuation
-        if budget is not None and res.actuations >= budget and BUDGET_REASON in res.reason:
-            lines.append(f"the budget of {budget} actuations ended the job before it found anything closer than zero "
-                         "pressure; give it more (--max-actuations) to know whether zero is the best this pose allows")
+        if spent := BUDGET_REASON.search(res.reason):
+            lines.append(f"the budget of {spent.group(1)} actuations ended the job before it found anything closer "
+                         "than zero pressure; give it more (--max-actuations) to know whether zero is the best this pose allows")
             return lines
         if res.pose_mode == "free":
             instead = ("try another body, or `mannequin reach TARGET` to see where the error lies (beyond full "
@@ -151,8 +152,7 @@ def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress], budget: in
     return lines
 
 
-def result_rows(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
-                budget: int | None = None) -> list[tuple[str, str]]:
+def result_rows(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = ()) -> list[tuple[str, str]]:
     """The job's summary as (label, text) rows: what it found, the error at zero pressure and at the end, the
     rig's state now. A row with an empty label continues the one before."""
     steps = f"{res.steps}" + (f" ({res.broyden_steps} of them without new probes)" if res.broyden_steps else "")
@@ -172,29 +172,27 @@ def result_rows(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgres
     rows += [("wall time", f"{res.wall_s:.0f} s"), ("run folder", res.run_dir)]
     if res.reason:
         rows.append(("why it stopped", res.reason))
-    outcome = outcome_lines(res, list(records), budget)
+    outcome = outcome_lines(res, list(records))
     rows += [("outcome" if i == 0 else "", line) for i, line in enumerate(outcome)]
     return rows
 
 
-def result_table(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
-                 budget: int | None = None) -> Table:
+def result_table(res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = ()) -> Table:
     """The summary as a table, for a terminal."""
     t = Table(title=f"job {res.job_id}: {res.state}", show_header=False)
-    for k, v in result_rows(res, rig, records, budget):
+    for k, v in result_rows(res, rig, records):
         t.add_row(k, v)
     return t
 
 
-def print_result(console: Console, res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = (),
-                 budget: int | None = None) -> None:
+def print_result(console: Console, res: msg.JobResult, rig: RigConfig, records: list[msg.JobProgress] = ()) -> None:
     """A table on a terminal; piped, one ``label: text`` line per row (a table as wide as its longest row
     padded every line with blanks for a log or grep)."""
     if console.is_terminal:
-        console.print(result_table(res, rig, records, budget))
+        console.print(result_table(res, rig, records))
         return
     console.print(f"job {res.job_id}: {res.state}", markup=False)
-    for k, v in result_rows(res, rig, records, budget):
+    for k, v in result_rows(res, rig, records):
         console.print(f"  {k}: {v}" if k else f"  {' ' * len('outcome')}  {v}", markup=False)
 
 
@@ -231,7 +229,7 @@ def _vent_directly(session: zenoh.Session, keys: Keys, console: Console, why: st
 
 def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, rig: RigConfig,
            timeout_s: float | None = None, on_progress=None, run_dir: str = "",
-           stop: OwnerStop | None = None, updates=None, budget: int | None = None) -> msg.JobResult:
+           stop: OwnerStop | None = None, updates=None) -> msg.JobResult:
     """Print progress of ``job_id`` until its result arrives, and return the result.
 
     ``updates`` is a subscriber on optimizer/progress declared before the job was submitted (else one is
@@ -241,8 +239,7 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
     the rig is brought to rest by the job's end, or vented through the bridge when the optimizer does
     not answer the cancel, does not end the job within its rest time and CANCEL_GRACE_S, or a second
     signal comes.
-    ``on_progress(update)`` may return text shown at the end of each row (the demo's clock); ``budget`` is the
-    job's actuation budget, when it has one (the summary says when it ended the job).
+    ``on_progress(update)`` may return text shown at the end of each row (the demo's clock).
     """
     sub = updates if updates is not None else session.declare_subscriber(keys.optimizer_progress)
     presence = session.liveliness().declare_subscriber(keys.health("optimizer"))  # a crash mid-job ends the wait
@@ -256,7 +253,7 @@ def follow(session: zenoh.Session, keys: Keys, job_id: str, console: Console, ri
     ask_at = time.monotonic()  # the status is asked at once: the job may have ended before `sub` was routed
 
     def ended(res: msg.JobResult) -> msg.JobResult:
-        print_result(console, res, rig, records, budget)
+        print_result(console, res, rig, records)
         return res
 
     try:
@@ -388,9 +385,8 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
                     print(f"{prog}: the optimizer refused the job: {plain_reason(reply.reason)}", file=sys.stderr)
                     return stop.exit_code or 1
                 console.print(f"job {reply.job.job_id} accepted; run folder {reply.job.run_dir}")
-                budget = getattr(built["req"], "options", {}).get("max_actuations")
                 res = follow(ss.session, keys, reply.job.job_id, console, rig, args.timeout,
-                             run_dir=reply.job.run_dir, stop=stop, updates=updates, budget=budget)
+                             run_dir=reply.job.run_dir, stop=stop, updates=updates)
             finally:
                 updates.undeclare()
             if stop.requested:  # the job ended (cancelled, the rig at rest) because this client was stopped

@@ -57,7 +57,7 @@ def test_rest_already_the_best_says_so_and_what_to_try():
 
 def test_a_job_that_never_measured_zero_says_so():
     lines = outcome_lines(_result(), [_progress(1, [3, 1, 0, 0], 7.5), _progress(2, [2, 2, 0, 0], 6.74)])
-    assert lines == ["zero pressure was not measured by this job (its first actuation was at 3.00, 1.00, 0.00, "
+    assert lines == ["zero pressure was not seen by this client (its first actuation was at 3.00, 1.00, 0.00, "
                      "0.00 kPa); at the end: mean 6.74 mm, max 20.1 mm"], lines
 
 
@@ -87,17 +87,25 @@ def test_a_target_error_names_the_file_once(tmp_path, monkeypatch):
 
 def test_a_budget_that_ended_the_job_at_zero_is_not_called_the_best_the_pose_allows():
     """`run dev_02 --max-actuations 3`: a plan at zero and two probes, then the budget: the job did not find
-    out whether zero is the best."""
+    out whether zero is the best. The job's reason says so, also to `resume`, which never knew the budget."""
     res = _result(actuations=3, steps=1, a_opt_kpa=[0.0] * 4, mean_err_mm=4.37, max_err_mm=18.5,
                   reason="actuation budget of 3 used")
     records = [_progress(1, [0, 0, 0, 0], 4.37), _progress(2, [2, 0, 0, 0], 4.47), _progress(3, [0, 2, 0, 0], 4.50)]
-    lines = outcome_lines(res, records, budget=3)
+    lines = outcome_lines(res, records)
     assert len(lines) == 2 and lines[1].startswith("the budget of 3 actuations ended the job"), lines
     assert "closest this pose allows" not in " ".join(lines)
-    assert "closest this pose allows" in outcome_lines(res, records, budget=10)[1]
     # the solver stopped by itself on its last allowed actuation (seen: solve dev_02 --max-actuations 2)
     own = msgspec.structs.replace(res, reason="predicted gain -1.82e-12 mm² below the noise floor 11.5 mm²")
-    assert "closest this pose allows" in outcome_lines(own, records, budget=3)[1]
+    assert "closest this pose allows" in outcome_lines(own, records)[1]
+
+
+def test_solve_says_how_the_plant_was_left_not_an_all_clear():
+    """`solve --plant` on a real rig printed "(the plant is left at rest)" whatever its rest said."""
+    from optimizer_service.cli import found_line
+
+    rest = "unknown: bringing the rig to rest failed: TimeoutError: no bridge/state"
+    line = found_line(["chest", "belly"], [2.0, 0.0], rest)
+    assert line == f"best pressures found: chest 2.00, belly 0.00 kPa; the plant now: {rest}", line
 
 
 def test_piped_the_summary_is_one_line_per_row_without_padding():
