@@ -56,8 +56,10 @@ STATUS_KEYS = {"sim": "sim_status", "bridge": "bridge_status", "scanner": "scann
 
 
 def scanner_line(info: dict) -> str:
-    """The scanner's rate, what it skipped and its last error, marked as earlier when the source runs now
-    (a start-up error kept in the status while frames flow is history, not the scanner's state)."""
+    """The scanner's rate, what it skipped, the state of its source when it does not run, and its last error.
+
+    The error is called the last, not an earlier one, also while the source runs: the scanner sets it while
+    running too (a failed frame, a bad sim/surface, a corrupt file) and its status carries no time of it."""
     if info.get("watched") is False:  # the live cloud is processed only for a subscriber
         rate = f"{info.get('rate_hz', 0):g} Hz, live cloud idle (no subscriber; captures answered)"
     else:
@@ -67,7 +69,7 @@ def scanner_line(info: dict) -> str:
     if drops := info.get("drops", 0):
         line += f", {drops} frames skipped to keep up (a newer frame came before one was processed)"
     if last := info.get("last_error"):
-        line += f", earlier error (the source has run since): {last}" if state == "running" else f", last error: {last}"
+        line += f", last error: {last}"
     return line
 
 

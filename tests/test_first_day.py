@@ -134,19 +134,22 @@ def test_piped_output_is_neither_wrapped_nor_coloured(monkeypatch):
     assert not re.search("\x1b\\[", out.getvalue())
 
 
-def test_status_marks_a_scanner_error_from_before_the_source_ran_as_earlier():
-    """`status` kept a start-up scanner error while the sim ran, as if current, and showed `drops 13803`
-    unexplained."""
+def test_status_says_the_scanners_last_error_without_guessing_its_age():
+    """`status` showed `drops 13803` unexplained; then it called any error kept while the source ran "earlier
+    (the source has run since)", though the scanner sets it while running too (a failed frame, a bad
+    sim/surface, a corrupt file) and its status carries no time of it."""
     from deploy.status import health_line
 
     info = {"source": "virtual", "rate_hz": 10.0, "rate_achieved_hz": 9.8, "watched": True, "drops": 13803,
-            "state": "running", "last_error": "no sim/surface yet; retrying in 0.5 s"}
+            "state": "running", "last_error": "processing failed: ValueError: empty cloud"}
     line = health_line("scanner", info)
-    assert "earlier error (the source has run since): no sim/surface yet" in line, line
+    assert line.endswith(", last error: processing failed: ValueError: empty cloud"), line
+    assert "earlier" not in line and "source running" not in line, line
     assert "13803 frames skipped to keep up" in line, line
-    failing = health_line("scanner", info | {"state": "retrying", "drops": 0})
+    failing = health_line("scanner", info | {"state": "retrying", "drops": 0,
+                                             "last_error": "no sim/surface yet; retrying in 0.5 s"})
     assert "source retrying" in failing and "last error: no sim/surface yet" in failing, failing
-    assert "earlier" not in failing and "skipped" not in failing, failing
+    assert "skipped" not in failing, failing
 
 
 def test_a_full_body_scan_in_other_units_than_given_says_which_fit():
