@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from shared.cli import one_line_error
+from shared.cliargs import writable_folder
 from shared.config import RIG_HELP, RigConfig, load_rig
 from shared.errors import MannequinError
 
@@ -187,12 +188,13 @@ def check_tls(rig: RigConfig, args) -> Check:
 
 def check_disk(rig: RigConfig) -> Check:
     run_dir = rig.runs_dir(rig.jobs.run_dir)
+    # a real file, not os.access: the permission bits say yes to root on a read-only mount or under /proc
+    if why := writable_folder(run_dir):
+        return failed("disk", f"cannot write run folders under {run_dir} ({why})",
+                      "set [jobs] run_dir to a writable folder" + ("" if rig.jobs.run_dir else " or XDG_DATA_HOME"))
     probe = run_dir
-    while not probe.exists() and probe != probe.parent:
+    while not probe.exists():  # reachable: writable_folder walked the same way
         probe = probe.parent
-    if not os.access(probe, os.W_OK):
-        return failed("disk", f"cannot write run folders under {run_dir} ({probe} is not writable)",
-                      "set [jobs] run_dir to a writable folder")
     free = shutil.disk_usage(probe).free
     if free < MIN_FREE_BYTES:
         return failed("disk", f"{free / 2**30:.2f} GiB free under {run_dir}", "free space or move [jobs] run_dir")

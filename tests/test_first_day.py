@@ -60,6 +60,17 @@ def test_doctor_names_the_resolved_run_folder(tmp_path, monkeypatch):
     assert str(tmp_path / "data" / "mannequin" / "runs") in check.detail and ".." not in check.detail, check
 
 
+def test_doctor_tries_the_run_folder_with_a_real_file(tmp_path, monkeypatch):
+    """os.access said yes to root under /proc and to anyone for a file where the folder should be."""
+    from deploy.doctor import check_disk
+
+    (tmp_path / "file").write_text("")
+    for data, why in (("/proc/mannequin-doctor", "/proc is not writable"), (tmp_path / "file", "is not a folder")):
+        monkeypatch.setenv("XDG_DATA_HOME", str(data))
+        check = check_disk(load_rig(_rig_copy(tmp_path / "a")))
+        assert check.status == "FAIL" and why in check.detail and "XDG_DATA_HOME" in check.fix, check
+
+
 @pytest.mark.parametrize("argv,what", [
     (["solve", "dev_01", "--initial", "500,0,0,0"], "--initial for chamber 'chest' is 500.0 kPa"),
     (["run", "dev_01", "--max-steps", "0"], "--max-steps: must be in 1..1000, got 0"),
