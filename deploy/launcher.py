@@ -99,9 +99,10 @@ def default_services(rig: RigConfig, rig_path: str | Path, endpoint: str, *, onl
     specs = []
     for name in service_names(rig, only):
         own = plant_rig_path if (name == "sim" and plant_rig_path) else rig_path
-        # absolute: the children run in the project's folder, not where the rig file was named from
+        # absolute paths: the children run in the project's folder, not where the files were named from
         argv = [python, "-m", "shared.cli", name, "--rig", str(Path(own).expanduser().resolve())]
-        argv += ["--zenoh-config", str(zenoh_config)] if zenoh_config else ["--connect", endpoint]
+        argv += (["--zenoh-config", str(Path(zenoh_config).expanduser().resolve())] if zenoh_config
+                 else ["--connect", endpoint])
         specs.append(ServiceSpec(name=name, argv=tuple(argv)))
     return specs
 

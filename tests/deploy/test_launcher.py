@@ -52,7 +52,8 @@ def test_services_of_virtual_and_real_rigs():
     # the rig file as an absolute path: the children run in the project's folder, not the caller's
     assert specs[0].argv[-5:] == ("bridge", "--rig", str(Path("r.toml").resolve()), "--connect", "tcp/127.0.0.1:7999")
     secure = default_services(lab, "r.toml", "ignored", zenoh_config="deploy/zenoh/client-tls.json5")
-    assert all(s.argv[-2:] == ("--zenoh-config", "deploy/zenoh/client-tls.json5") for s in secure)
+    assert all(s.argv[-2:] == ("--zenoh-config", str(Path("deploy/zenoh/client-tls.json5").resolve()))
+               for s in secure)  # the Zenoh config too: `up --zenoh-config client.json5` from another folder
 
 
 def test_stack_file_errors_name_the_problem(tmp_path):
