@@ -42,6 +42,7 @@ from shared.session import DEFAULT_ROUTER_ENDPOINT, ServiceSession, make_zenoh_c
 VIRTUAL_SERVICES = ("sim", "bridge", "scanner", "optimizer")
 EXIT_INTERRUPTED = 128 + signal.SIGINT  # 130
 BRIDGE_ASK_S = 1.0  # how often `up` asks a bridge that is up whether it has its device yet
+SUPERVISE_TICK_S = 0.2  # how often `up`'s loop looks at its services and a stop signal
 REAL_SERVICES = ("bridge", "scanner", "optimizer")
 
 
@@ -125,6 +126,57 @@ def bridge_pending(info: dict | None) -> str | None:
     if info.get("mode") == "unconfigured":  # no link, or the handshake (HELLO, INFO, CONFIG) not finished
         return info.get("waiting") or "the handshake with its device has not finished"
     return None
+
+
+class ReadyWatch:
+    """What ``mannequin up`` says about readiness, from what its loop sees: ready once every service is ready
+    and the bridge has its device (``bridge_pending`` None); past ``timeout_s`` without, once, what it still
+    waits for, and ready all the same when that comes later. Pure: the loop hands it the time and the state."""
+
+    def __init__(self, timeout_s: float, start_s: float):
+        self.timeout_s = timeout_s
+        self.deadline_s = start_s + timeout_s
+        self.ready = False
+        self.late = False
+
+    def see(self, now_s: float, waiting: list[str], bridge: str | None) -> str | None:
+        """The line to print now, if any: ``waiting`` the services not ready, ``bridge`` what the bridge still
+        waits for (None: nothing, or no bridge in the stack)."""
+        if self.ready:
+            return None
+        if not waiting and bridge is None:
+            self.ready = True
+            return "ready"
+        if not self.late and now_s > self.deadline_s:
+            self.late = True
+            what = ", ".join(waiting) if waiting else f"the bridge ({bridge})"
+            return f"not ready after {self.timeout_s:.0f} s: still waiting for {what}"
+        return None
+
+
+class BridgeAsk:
+    """The bridge's status asked off ``up``'s loop, at most every BRIDGE_ASK_S: a query waits up to its timeout
+    for an answer, and the loop must see a Ctrl-C at once."""
+
+    def __init__(self, stack: "Stack"):
+        self._stack = stack
+        self._thread: threading.Thread | None = None
+        self._next_s = 0.0
+        self.pending: str | None = bridge_pending(None)
+
+    def poll(self, now_s: float) -> str | None:
+        """What the bridge waited for at the last answer (asking again when due); None: it has its device."""
+        if now_s >= self._next_s and (self._thread is None or not self._thread.is_alive()):
+            self._next_s = now_s + BRIDGE_ASK_S
+            self._thread = threading.Thread(target=self._ask, name="up-bridge-status", daemon=True)
+            self._thread.start()
+        return self.pending
+
+    def _ask(self) -> None:
+        try:
+            self.pending = bridge_pending(self._stack.service_status("bridge"))
+        except zenoh.ZError:  # the watcher's session closed under the query: up is stopping
+            pass
 
 
 def load_stack_file(path: str | Path) -> list[ServiceSpec]:
@@ -594,28 +646,24 @@ def main(argv: list[str] | None = None) -> int:
               file=sys.stderr)
         return 1
     names = ", ".join(s.name for s in stack.specs)
-    print(f"mannequin up: starting {names}; logs in {stack.log_dir}", flush=True)
-    deadline = time.monotonic() + args.ready_timeout
-    announced = False
-    pending: str | None = None
-    next_ask = 0.0
-    while not stop.wait(0.2):
-        if not announced and stack.wait_ready(0):
-            if "bridge" in stack.states() and time.monotonic() >= next_ask:  # ready once it has its device too
-                next_ask = time.monotonic() + BRIDGE_ASK_S
-                pending = bridge_pending(stack.service_status("bridge"))
-            if pending is None:
-                print(f"mannequin up: ready, {len(stack.specs)} service(s) ({names}) on {stack.endpoint}", flush=True)
-                announced = True
-        if not announced and time.monotonic() > deadline:
+    try:
+        print(f"mannequin up: starting {names}; logs in {stack.log_dir}", flush=True)
+        watch = ReadyWatch(args.ready_timeout, time.monotonic())
+        bridge = BridgeAsk(stack) if "bridge" in stack.states() else None
+        while not stop.wait(SUPERVISE_TICK_S):
+            if watch.ready:
+                continue
             waiting = [n for n, st in stack.states().items() if st.state != "ready"]
-            what = ", ".join(waiting) if waiting else f"the bridge ({pending})"
-            print(f"mannequin up: not ready after {args.ready_timeout:.0f} s: still waiting for {what}",
-                  file=sys.stderr, flush=True)
-            announced = True  # keep supervising; say it once
-    print("mannequin up: stopping", flush=True)
-    stack.stop()
-    print("mannequin up: stopped", flush=True)
+            pending = bridge.poll(time.monotonic()) if bridge is not None and not waiting else None
+            line = watch.see(time.monotonic(), waiting, pending)
+            if line == "ready":
+                print(f"mannequin up: ready, {len(stack.specs)} service(s) ({names}) on {stack.endpoint}", flush=True)
+            elif line:  # keep supervising; said once
+                print(f"mannequin up: {line}", file=sys.stderr, flush=True)
+    finally:
+        print("mannequin up: stopping", flush=True)
+        stack.stop()
+        print("mannequin up: stopped", flush=True)
     if stack.failed_services:
         return 1
     return EXIT_INTERRUPTED if signal.SIGINT in received else 0

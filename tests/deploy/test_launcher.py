@@ -255,3 +255,38 @@ def test_up_is_ready_only_once_the_bridge_has_its_device():
     assert bridge_pending(None) == "its status query got no answer yet"
     for mode in ("inactive", "active", "fault", "estop"):  # linked: a fault is the status's to show
         assert bridge_pending({"mode": mode, "waiting": ""}) is None
+
+
+def test_up_says_ready_also_after_it_said_it_was_not():
+    """Past --ready-timeout `up` said once what it waited for and then never `ready`, though the bridge got
+    its device later."""
+    from deploy.launcher import ReadyWatch
+
+    watch = ReadyWatch(120.0, start_s=0.0)
+    assert watch.see(10.0, ["bridge"], None) is None
+    assert watch.see(121.0, [], "waiting for the device on /dev/ttyACM0") == (
+        "not ready after 120 s: still waiting for the bridge (waiting for the device on /dev/ttyACM0)")
+    assert watch.see(200.0, [], "waiting for the device on /dev/ttyACM0") is None  # said once
+    assert watch.see(300.0, [], None) == "ready" and watch.ready
+    assert watch.see(301.0, [], None) is None
+
+
+def test_up_asks_the_bridge_without_holding_up_its_loop():
+    """The bridge's status query (up to 2 s without an answer) ran in `up`'s loop: a Ctrl-C waited for it."""
+    from deploy.launcher import BridgeAsk
+
+    class SlowBridge:  # stands in for Stack.service_status: a Zenoh query that has no answer yet
+        def __init__(self):
+            self.answer, self.asked = threading.Event(), threading.Event()
+
+        def service_status(self, name):
+            self.asked.set()
+            self.answer.wait(30)
+            return {"mode": "inactive", "waiting": ""}
+
+    slow = SlowBridge()
+    ask = BridgeAsk(slow)
+    assert ask.poll(0.0) == "its status query got no answer yet"  # returned at once, the query under way
+    assert slow.asked.wait(10)
+    slow.answer.set()
+    wait_until(lambda: ask.poll(10.0) is None, 10, "the bridge's answer")
