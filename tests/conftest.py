@@ -10,6 +10,7 @@ set of system resources (network namespaces). Ports and pty paths are per test (
 from __future__ import annotations
 
 import os
+import shutil
 import tempfile
 
 import pytest
@@ -19,7 +20,9 @@ from tests.support import Proc, free_tcp_port, mannequin
 # Run folders and reports a test does not place itself go to the per-user data folder
 # (shared.config.user_runs_dir): here one of the test run's own, not the home folder of whoever runs it.
 # Set before any test starts a child process, so the services and commands they start inherit it.
-os.environ["XDG_DATA_HOME"] = tempfile.mkdtemp(prefix="mannequin-test-data-")
+# Removed when this process's pytest ends (pytest_unconfigure: the xdist controller and each worker make one).
+DATA_HOME = tempfile.mkdtemp(prefix="mannequin-test-data-")
+os.environ["XDG_DATA_HOME"] = DATA_HOME
 
 XDIST_GROUPS = {
     "tests/e2e/test_end_to_end.py": "e2e",  # one stack of four services per module, its jobs in sequence
@@ -46,6 +49,10 @@ QUICK_AFTER_LONG = 4
 # of their failures under load is CPU starvation, not their assertions.
 REAL_TIME_LAST = ("tests/firmware/test_host_firmware.py", "tests/bridge/test_closed_loop.py", "tests/bridge/test_openpneu.py", "tests/bridge/test_vent.py",
                   "tests/bridge/test_report_gaps.py", "tests/scanner/test_service.py")
+
+
+def pytest_unconfigure(config: pytest.Config) -> None:
+    shutil.rmtree(DATA_HOME, ignore_errors=True)
 
 
 def _module(item: pytest.Item) -> str:
