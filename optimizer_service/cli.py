@@ -14,7 +14,7 @@ import numpy as np
 from shared.config import DEFAULT_RIG, RIG_HELP, load_rig
 from shared.errors import MannequinError
 from shared.geometry import load_mesh
-from shared.cliargs import int_at_least, pressures, writable_folder
+from shared.cliargs import int_at_least, pressures, run_folder_problem
 from shared.registry import SOLVERS
 
 
@@ -85,10 +85,10 @@ def solve_main(argv: list[str] | None = None) -> int:
         if args.plant_rig and args.plant != "sim":
             parser.error("--plant-rig is for the sim plant (an outside plant brings its own physics)")
         # the report's folder is checked before the work: a solve takes minutes, its report one write
-        out_root = args.out.expanduser().resolve() if args.out is not None else rig.runs_dir(rig.optimizer.run_dir)
-        if why := writable_folder(out_root):
-            raise MannequinError(f"--out {args.out}: {why}" if args.out is not None else
-                                 f"report folders go to {out_root} ([optimizer] run_dir): {why}; give --out")
+        given = args.out.expanduser().resolve() if args.out is not None else None
+        if problem := run_folder_problem(rig, given, option="--out", section="optimizer", what="report folders"):
+            raise MannequinError(problem)
+        out_root = given or rig.runs_dir(rig.optimizer.run_dir)
         loaded = load_target(args.target, rig, units=args.units, full_body=args.full_body)
         solver_name = args.solver or rig.optimizer.solver
         stamp = datetime.now().strftime("%Y%m%d-%H%M%S")

@@ -21,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from shared.cliargs import writable_folder
+from shared.cliargs import run_folder_problem
 from shared.config import DEFAULT_RIG, RIG_HELP, RigConfig, load_rig
 from shared.errors import MannequinError
 from shared.files import write_atomic
@@ -271,10 +271,10 @@ def main(argv: list[str] | None = None) -> int:
         if args.plant_rig:
             predictor = SkinPredictor.for_plant(rig, load_rig(args.plant_rig))
         name = loaded.mesh.name or loaded.path.stem
-        out = (Path(args.out).expanduser().resolve() if args.out
-               else rig.runs_dir(rig.optimizer.run_dir) / f"reach-{name}")
-        if why := writable_folder(out):
-            raise MannequinError(f"--out {out}: {why}")
+        given = Path(args.out).expanduser().resolve() if args.out else None
+        if problem := run_folder_problem(rig, given, option="--out", section="optimizer", what="reports"):
+            raise MannequinError(problem)
+        out = given or rig.runs_dir(rig.optimizer.run_dir) / f"reach-{name}"
     except (MannequinError, ValueError, OSError) as exc:
         print(f"mannequin reach: {exc}", file=sys.stderr)
         return 2

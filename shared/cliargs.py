@@ -54,25 +54,29 @@ def writable_folder(folder: Path) -> str | None:
     return None
 
 
-def run_folder_problem(rig, runs: Path | None = None, *, option: str | None = None) -> str | None:
-    """None if job run folders can be made in ``runs`` (default: the rig's ``[jobs] run_dir``, empty: the
-    per-user data folder), else one line naming the folder, why not and how to move it: the rig file's
-    ``[jobs] run_dir``, ``XDG_DATA_HOME`` for the per-user default, and the command's ``option`` if it has one.
+def run_folder_problem(rig, runs: Path | None = None, *, option: str | None = None, section: str = "jobs",
+                       what: str = "run folders") -> str | None:
+    """None if ``what`` (job run folders; reports with ``section="optimizer"``) can be made in ``runs``
+    (default: the rig's ``[SECTION] run_dir``, empty: the per-user data folder), else one line naming the
+    folder, why not and how to move it: the rig file's ``[SECTION] run_dir``, ``XDG_DATA_HOME`` for the
+    per-user default, and the command's ``option`` if it has one.
 
-    Said before a stack starts: an optimizer that cannot make its run root exits at once, and under a
-    supervisor it would only be restarted until given up on.
+    Said before the work or a stack starts: an optimizer that cannot make its run root exits at once, and
+    under a supervisor it would only be restarted until given up on.
     """
-    root = runs if runs is not None else rig.runs_dir(rig.jobs.run_dir)
+    value = getattr(rig, section).run_dir
+    root = runs if runs is not None else rig.runs_dir(value)
     why = writable_folder(root)
     if why is None:
         return None
+    key = f"[{section}] run_dir"
     if runs is not None:
-        where, moves = f"{option} {root}", [f"another {option}"]
-    elif rig.jobs.run_dir:
-        where, moves = f"run folders go to {root} (the rig file's [jobs] run_dir)", ["change [jobs] run_dir"]
+        where, moves = f"{option} {root}", [f"give another {option}"]
+    elif value:
+        where, moves = f"{what} go to {root} (the rig file's {key})", [f"change {key}"]
     else:
-        where = f"run folders go to {root} (the per-user data folder)"
-        moves = ["set [jobs] run_dir in the rig file", "set XDG_DATA_HOME (they go to $XDG_DATA_HOME/mannequin/runs)"]
+        where = f"{what} go to {root} (the per-user data folder)"
+        moves = [f"set {key} in the rig file", "set XDG_DATA_HOME (they go to $XDG_DATA_HOME/mannequin/runs)"]
     if option and runs is None:
         moves.append(f"give {option} DIR")
     return f"{where}: {why}; {' or '.join(moves)}"

@@ -122,6 +122,21 @@ def test_a_data_folder_that_cannot_be_written_is_one_line_before_any_service_sta
     assert code == (1 if prog == "optimizer" else 2)  # the service's start-up errors are 1, a command's are 2
 
 
+@pytest.mark.parametrize("command,what", [("solve", "report folders"), ("reach", "reports")])
+def test_solve_and_reach_name_the_per_user_folder_they_could_not_write(command, what, capsys, monkeypatch):
+    """solve said "report folders go to ... ([optimizer] run_dir)" with that key empty; reach said "--out"
+    for a folder no --out had named."""
+    monkeypatch.setenv("XDG_DATA_HOME", "/proc/mannequin-test-data")
+    with pytest.raises(SystemExit) as info:
+        raise SystemExit(main([command, "dev_01"]))
+    line = capsys.readouterr().err.strip()
+    assert info.value.code == 2 and "\n" not in line, line
+    assert line.startswith(f"mannequin {command}: {what} go to /proc/mannequin-test-data/mannequin/runs (the "
+                           "per-user data folder): /proc is not writable; set [optimizer] run_dir in the rig file "
+                           "or set XDG_DATA_HOME"), line
+    assert line.endswith("or give --out DIR"), line
+
+
 def test_a_run_folder_problem_names_what_moves_that_folder(tmp_path):
     from shared.cliargs import run_folder_problem
 
@@ -130,7 +145,7 @@ def test_a_run_folder_problem_names_what_moves_that_folder(tmp_path):
     assert said.startswith("run folders go to /proc/mannequin-runs (the rig file's [jobs] run_dir)"), said
     assert "XDG_DATA_HOME" not in said, said  # it does not move a folder the rig file names
     given = run_folder_problem(own, Path("/proc/x"), option="--runs")
-    assert given == "--runs /proc/x: /proc is not writable; another --runs", given
+    assert given == "--runs /proc/x: /proc is not writable; give another --runs", given
     assert run_folder_problem(own, tmp_path / "runs", option="--runs") is None
 
 
