@@ -138,7 +138,8 @@ def outcome_lines(res: msg.JobResult, records: list[msg.JobProgress]) -> list[st
         # the budget ended it only when the job says so: a solver may stop by itself on its last allowed actuation
         if spent := BUDGET_REASON.search(res.reason):
             lines.append(f"the budget of {spent.group(1)} actuations ended the job before it found anything closer "
-                         "than zero pressure; give it more (--max-actuations) to know whether zero is the best this pose allows")
+                         "than zero pressure; give it more (--max-actuations) to know whether zero is the best "
+                         "this pose allows")
             return lines
         if res.pose_mode == "free":
             instead = ("try another body, or `mannequin reach TARGET` to see where the error lies (beyond full "
