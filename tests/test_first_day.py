@@ -60,6 +60,17 @@ def test_doctor_names_the_resolved_run_folder(tmp_path, monkeypatch):
     assert str(tmp_path / "data" / "mannequin" / "runs") in check.detail and ".." not in check.detail, check
 
 
+def test_doctor_tries_the_run_folder_with_a_real_file(tmp_path, monkeypatch):
+    """os.access said yes to root under /proc and to anyone for a file where the folder should be."""
+    from deploy.doctor import check_disk
+
+    (tmp_path / "file").write_text("")
+    for data, why in (("/proc/mannequin-doctor", "/proc is not writable"), (tmp_path / "file", "is not a folder")):
+        monkeypatch.setenv("XDG_DATA_HOME", str(data))
+        check = check_disk(load_rig(_rig_copy(tmp_path / "a")))
+        assert check.status == "FAIL" and why in check.detail and "XDG_DATA_HOME" in check.fix, check
+
+
 @pytest.mark.parametrize("argv,what", [
     (["solve", "dev_01", "--initial", "500,0,0,0"], "--initial for chamber 'chest' is 500.0 kPa"),
     (["run", "dev_01", "--max-steps", "0"], "--max-steps: must be in 1..1000, got 0"),
@@ -88,6 +99,56 @@ def test_a_folder_root_may_not_write_is_refused_before_the_work():
     assert writable_folder(Path("/tmp")) is None
 
 
+@pytest.mark.parametrize("prog", ["up", "demo", "optimizer"])
+def test_a_data_folder_that_cannot_be_written_is_one_line_before_any_service_starts(prog, monkeypatch, capsys):
+    """With HOME unwritable the optimizer died at start with a bare `[Errno 13] Permission denied`, `up`
+    restarted it five times and `demo` waited 180 s to say only `the stack did not come up`."""
+    from deploy import demo, launcher
+    from optimizer_service import service
+
+    monkeypatch.setenv("XDG_DATA_HOME", "/proc/mannequin-test-data")  # root may not write there either
+
+    def started(_stack):
+        raise AssertionError("a stack was started")
+
+    monkeypatch.setattr(launcher.Stack, "start", started)  # demo's Stack too
+    code = {"up": launcher.main, "demo": demo.main, "optimizer": service.main}[prog]([])
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert len(lines) == 1, lines
+    assert lines[0].startswith(f"mannequin {prog}: run folders go to /proc/mannequin-test-data/mannequin/runs "
+                               "(the per-user data folder): /proc is not writable; "), lines
+    assert "set [jobs] run_dir in the rig file" in lines[0] and "set XDG_DATA_HOME" in lines[0], lines
+    assert ("give --runs DIR" in lines[0]) == (prog == "optimizer"), lines
+    assert code == (1 if prog == "optimizer" else 2)  # the service's start-up errors are 1, a command's are 2
+
+
+@pytest.mark.parametrize("command,what", [("solve", "report folders"), ("reach", "reports")])
+def test_solve_and_reach_name_the_per_user_folder_they_could_not_write(command, what, capsys, monkeypatch):
+    """solve said "report folders go to ... ([optimizer] run_dir)" with that key empty; reach said "--out"
+    for a folder no --out had named."""
+    monkeypatch.setenv("XDG_DATA_HOME", "/proc/mannequin-test-data")
+    with pytest.raises(SystemExit) as info:
+        raise SystemExit(main([command, "dev_01"]))
+    line = capsys.readouterr().err.strip()
+    assert info.value.code == 2 and "\n" not in line, line
+    assert line.startswith(f"mannequin {command}: {what} go to /proc/mannequin-test-data/mannequin/runs (the "
+                           "per-user data folder): /proc is not writable; set [optimizer] run_dir in the rig file "
+                           "or set XDG_DATA_HOME"), line
+    assert line.endswith("or give --out DIR"), line
+
+
+def test_a_run_folder_problem_names_what_moves_that_folder(tmp_path):
+    from shared.cliargs import run_folder_problem
+
+    own = load_rig(_rig_copy(tmp_path, extra='\n[jobs]\nrun_dir = "/proc/mannequin-runs"\n'))
+    said = run_folder_problem(own)
+    assert said.startswith("run folders go to /proc/mannequin-runs (the rig file's [jobs] run_dir)"), said
+    assert "XDG_DATA_HOME" not in said, said  # it does not move a folder the rig file names
+    given = run_folder_problem(own, Path("/proc/x"), option="--runs")
+    assert given == "--runs /proc/x: /proc is not writable; give another --runs", given
+    assert run_folder_problem(own, tmp_path / "runs", option="--runs") is None
+
+
 def test_piped_output_is_neither_wrapped_nor_coloured(monkeypatch):
     """Piped, rich wrapped at 80 columns: table rows and the printed `mannequin resume ...` broke."""
     out = io.StringIO()
@@ -99,19 +160,22 @@ def test_piped_output_is_neither_wrapped_nor_coloured(monkeypatch):
     assert not re.search("\x1b\\[", out.getvalue())
 
 
-def test_status_marks_a_scanner_error_from_before_the_source_ran_as_earlier():
-    """`status` kept a start-up scanner error while the sim ran, as if current, and showed `drops 13803`
-    unexplained."""
+def test_status_says_the_scanners_last_error_without_guessing_its_age():
+    """`status` showed `drops 13803` unexplained; then it called any error kept while the source ran "earlier
+    (the source has run since)", though the scanner sets it while running too (a failed frame, a bad
+    sim/surface, a corrupt file) and its status carries no time of it."""
     from deploy.status import health_line
 
     info = {"source": "virtual", "rate_hz": 10.0, "rate_achieved_hz": 9.8, "watched": True, "drops": 13803,
-            "state": "running", "last_error": "no sim/surface yet; retrying in 0.5 s"}
+            "state": "running", "last_error": "processing failed: ValueError: empty cloud"}
     line = health_line("scanner", info)
-    assert "earlier error (the source has run since): no sim/surface yet" in line, line
+    assert line.endswith(", last error: processing failed: ValueError: empty cloud"), line
+    assert "earlier" not in line and "source running" not in line, line
     assert "13803 frames skipped to keep up" in line, line
-    failing = health_line("scanner", info | {"state": "retrying", "drops": 0})
+    failing = health_line("scanner", info | {"state": "retrying", "drops": 0,
+                                             "last_error": "no sim/surface yet; retrying in 0.5 s"})
     assert "source retrying" in failing and "last error: no sim/surface yet" in failing, failing
-    assert "earlier" not in failing and "skipped" not in failing, failing
+    assert "skipped" not in failing, failing
 
 
 def test_a_full_body_scan_in_other_units_than_given_says_which_fit():
