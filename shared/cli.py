@@ -256,6 +256,9 @@ def _main(argv: list[str] | None) -> int:
     if not argv:
         parser.print_help()
         return 2
+    if argv[0] not in COMMANDS and argv[0] not in ("-h", "--help"):
+        print(f"mannequin: no command {argv[0]!r} (`mannequin --help` lists the commands)", file=sys.stderr)
+        return 2
     ns = parser.parse_args(argv[:1])
     func = load_command(ns.command)
     rest = join_negative_values(argv[1:])

@@ -25,7 +25,8 @@ def test_every_command_loads():
 
 def test_unknown_command_is_an_error():
     out = run("fly")
-    assert out.returncode == 2 and "invalid choice" in out.stderr
+    assert out.returncode == 2 and out.stdout == ""
+    assert out.stderr == "mannequin: no command 'fly' (`mannequin --help` lists the commands)\n", out.stderr
 
 
 def test_status_reports_without_services(router):
