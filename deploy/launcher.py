@@ -55,6 +55,10 @@ class ServiceSpec:
     ready_line: bool = True  # wait for "mannequin NAME: ready"
     liveliness: bool = True  # wait for the health/NAME token
     env: tuple[tuple[str, str], ...] = ()
+    # stopped on its own before the others, given this long between SIGTERM and SIGKILL (None: stopped with
+    # the rest, within the launcher's grace): the optimizer, whose running job must still bring the rig to
+    # rest through the bridge and write its result
+    stop_first_s: float | None = None
 
     @property
     def ready_pattern(self) -> re.Pattern:
@@ -89,6 +93,9 @@ def service_names(rig: RigConfig, only: Iterable[str] | None = None) -> list[str
     return names
 
 
+OPTIMIZER_STOP_MARGIN_S = 10.0  # beyond [jobs] rest_timeout_s: the cancel itself, the result and the report
+
+
 def default_services(rig: RigConfig, rig_path: str | Path, endpoint: str, *, only: Iterable[str] | None = None,
                      zenoh_config: str | Path | None = None, python: str = sys.executable,
                      plant_rig_path: str | Path | None = None) -> list[ServiceSpec]:
@@ -104,7 +111,9 @@ def default_services(rig: RigConfig, rig_path: str | Path, endpoint: str, *, onl
         argv = [python, "-m", "shared.cli", name, "--rig", str(Path(own).expanduser().resolve())]
         argv += (["--zenoh-config", str(Path(zenoh_config).expanduser().resolve())] if zenoh_config
                  else ["--connect", endpoint])
-        specs.append(ServiceSpec(name=name, argv=tuple(argv)))
+        # a job cancelled by the stop waits up to rest_timeout_s for the rig at rest, then writes its result
+        first = rig.jobs.rest_timeout_s + OPTIMIZER_STOP_MARGIN_S if name == "optimizer" else None
+        specs.append(ServiceSpec(name=name, argv=tuple(argv), stop_first_s=first))
     return specs
 
 
@@ -278,6 +287,9 @@ class Stack:
         self._lock = threading.Condition()
         self._alive: set[str] = set()
         self._stopping = threading.Event()
+        # set once stop() has ended every child: the supervisor thread, which started them, lives until then
+        # (their parent-death signal is tied to it: its end would SIGTERM them all at once, out of order)
+        self._children_stopped = threading.Event()
         self._router = None
         self._watch: ServiceSession | None = None
         self._sub = None
@@ -329,18 +341,12 @@ class Stack:
                     return False
                 self._lock.wait(min(left, 0.5))
 
-    def stop(self) -> None:
-        """Stop every service (reverse start order, process groups, SIGTERM then SIGKILL), then the router."""
-        if self._stopping.is_set():
-            return
-        self._stopping.set()
-        with self._lock:
-            states = list(reversed(self._states.values()))
-            self._lock.notify_all()
+    def _terminate(self, states: list, grace_s: float) -> None:
+        """SIGTERM the process groups of ``states`` at once; SIGKILL what is left after ``grace_s``."""
         for st in states:
             if st.popen is not None and st.popen.poll() is None:
                 _signal_group(st.popen.pid, signal.SIGTERM)
-        deadline = time.monotonic() + self.grace_s
+        deadline = time.monotonic() + grace_s
         for st in states:
             p = st.popen
             if p is None:
@@ -348,11 +354,26 @@ class Stack:
             try:
                 p.wait(max(deadline - time.monotonic(), 0.0))
             except subprocess.TimeoutExpired:
-                self._out.line(st.spec.name, f"did not stop within {self.grace_s:.1f} s: SIGKILL")
+                self._out.line(st.spec.name, f"did not stop within {grace_s:.1f} s: SIGKILL")
                 p.kill()
                 p.wait(5)
             # whatever the child left in its group goes too
             _signal_group(p.pid, signal.SIGKILL)
+
+    def stop(self) -> None:
+        """Stop every service, then the router: the job owner (optimizer) first, given the time its job's end
+        needs, then the rest in reverse start order (process groups, SIGTERM then SIGKILL after the grace)."""
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        with self._lock:
+            states = list(reversed(self._states.values()))
+            self._lock.notify_all()
+        first = [st for st in states if st.spec.stop_first_s is not None]
+        for st in first:  # the job owner first, while the services its job's end needs still run
+            self._terminate([st], st.spec.stop_first_s)
+        self._terminate([st for st in states if st not in first], self.grace_s)
+        self._children_stopped.set()
         for st in states:
             if st.reader is not None:
                 st.reader.join(5)
@@ -526,6 +547,9 @@ class Stack:
                     elif st.state == "backoff" and now >= st.restart_at and not self._stopping.is_set():
                         self._launch(st)
                 self._lock.wait(0.05)
+        # the children's parent-death signal is tied to this thread: its end now would SIGTERM them all at
+        # once; stop() ends them in order (the job owner first), then lets it go
+        self._children_stopped.wait()
 
 
 _PR_SET_PDEATHSIG = 1

@@ -142,7 +142,7 @@ def main(argv: list[str] | None = None) -> int:
                 rig.simulation, time_scale=args.time_scale))
         world = VirtualWorld(rig, background=True)
         session = ServiceSession("sim", Keys(rig.name), zenoh_config_from_args(args, rig))
-        emu = make_emulator(rig, link_path=args.link, time_scale=args.emulator_time_scale).start()
+        emu = make_emulator(rig, link_path=args.link, time_scale=args.emulator_time_scale, realtime=True).start()
         service = SimService(rig, session, emu, world)
     except (MannequinError, OSError, ValueError) as exc:
         print(f"mannequin sim: {exc}", file=sys.stderr)

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 
 from firmware_bridge import protocol as p
+from shared import priority
 from shared.config import EmulatorConfig, RigConfig
 
 from .pneumatics import ATM_KPA, PneumaticParams, Pneumatics
@@ -208,8 +209,12 @@ class Emulator:
     """
 
     def __init__(self, rig: RigConfig, *, link_path: str | os.PathLike | None = None,
-                 time_scale: float | None = None, seed: int | None = None):
+                 time_scale: float | None = None, seed: int | None = None, realtime: bool = False):
         self.rig = rig
+        # realtime: the thread asks for real-time priority (shared.priority), as a microcontroller has a CPU
+        # of its own: on a busy host a starved thread pauses the simulated world while the host's loop runs on
+        self.realtime = realtime
+        self.priority = ""  # what scheduling the thread got, once it runs
         self.time_scale = rig.emulator.time_scale if time_scale is None else float(time_scale)
         if not self.time_scale > 0:
             raise ValueError(f"time_scale must be > 0, got {time_scale}")
@@ -264,6 +269,7 @@ class Emulator:
 
     # -- the thread ---------------------------------------------------------------------------------
     def _run(self) -> None:
+        self.priority = priority.realtime() if self.realtime else priority.current()
         wall0 = time.monotonic()
         sim0_us = self.firmware.time_us
         step_s = self.rig.emulator.physics_dt_s
@@ -423,6 +429,7 @@ class Emulator:
                     "commands": fw.commands_received, "rx_errors": fw.rx_errors, "estop": fw.estop,
                     "watchdog_tripped": fw.watchdog_tripped, "frames_out": self.frames_out,
                     "bytes_corrupted": self.bytes_corrupted, "bytes_dropped": self.bytes_dropped,
+                    "starved_s": round(self.starved_s, 3), "priority": self.priority,
                     "true_kpa": [round(float(x), 3) for x in fw.true_pressures_kpa()]}
 
 

@@ -53,7 +53,9 @@ def stack():
     started = []
 
     def start(rig):
-        emu = make_emulator(rig).start()  # our firmware, or the OpenPneu board the rig names
+        # our firmware, or the OpenPneu board the rig names; at real-time priority as the sim runs it (a
+        # microcontroller has a CPU of its own: starved on a busy host, its world paused under a running loop)
+        emu = make_emulator(rig, realtime=True).start()
         rec = Recorder()
         bridge = Bridge(rig, on_state=rec.state, on_event=rec.event).start()
         started.append((emu, bridge))

@@ -139,6 +139,26 @@ def test_sigkill_after_grace_leaves_no_orphans(tmp_path):
     assert not pid_alive(rec["pid"]) and not pid_alive(rec["grandchild"])
 
 
+def test_the_job_owner_stops_first_and_gets_its_own_grace(tmp_path):
+    """The soak's finding: `up` SIGTERMed every service at once and SIGKILLed the optimizer after 5 s while
+    its cancelled job was bringing the rig to rest through the bridge (the job's result was never written).
+    The owner stops alone first, within its own grace, while the services it needs still run."""
+    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+    out = _Buf()
+    owner = fake_spec("owner", endpoint, tmp_path / "o.jsonl", "--stop-takes", "1.5", "--stopped",
+                      str(tmp_path / "o.stopped"), stop_first_s=20.0)
+    worker = fake_spec("worker", endpoint, tmp_path / "w.jsonl", "--stopped", str(tmp_path / "w.stopped"))
+    stack = _stack(tmp_path, [worker, owner], endpoint=endpoint, grace_s=0.5, out=out)
+    with stack:
+        assert stack.wait_ready(30), out.text()
+    assert "SIGKILL" not in out.text(), out.text()
+    assert stack.states()["owner"].last_exit == 0 and stack.states()["worker"].last_exit == 0
+    owner_exit, worker_exit = (float((tmp_path / f).read_text()) for f in ("o.stopped", "w.stopped"))
+    assert worker_exit > owner_exit  # the worker (the bridge) ran on until the owner was done
+    assert {s.name: s.stop_first_s for s in default_services(load_rig(), "r.toml", "e")}["optimizer"] \
+        == load_rig().jobs.rest_timeout_s + 10.0
+
+
 def test_mannequin_up_cli_supervises_and_stops_on_sigint(tmp_path):
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     stack_file = tmp_path / "stack.toml"

@@ -31,6 +31,8 @@ def main(argv=None) -> int:
     p.add_argument("--ignore-term", action="store_true", help="ignore SIGTERM (the launcher must SIGKILL)")
     p.add_argument("--grandchild", action="store_true", help="start a long-lived child process of our own")
     p.add_argument("--chatter", type=int, default=0, help="print this many 100-byte lines once ready")
+    p.add_argument("--stop-takes", type=float, default=0.0, help="seconds between SIGTERM and the exit")
+    p.add_argument("--stopped", help="file to write the monotonic time of the exit into")
     args = p.parse_args(argv)
 
     state = Path(args.state)
@@ -58,6 +60,9 @@ def main(argv=None) -> int:
             print("chatter done", flush=True)
         while not stop.wait(0.5):  # a timeout: the main thread must wake to run signal handlers
             pass
+        time.sleep(args.stop_takes)  # a service finishing its work (the optimizer's job bringing the rig to rest)
+    if args.stopped:
+        Path(args.stopped).write_text(repr(time.monotonic()))
     return 0
 
 
