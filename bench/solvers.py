@@ -250,6 +250,8 @@ def _dfo(name, solver, sampler, plant, rig, budget):
         reason = str(sol.msg)
     except Exception as exc:  # a library failing mid-run is recorded, not hidden
         state, reason = "failed", f"{type(exc).__name__}: {exc}"
+    if "ev" not in best:  # the library failed before its first evaluation: nothing was measured
+        return {"mean": float("nan"), "max": float("nan"), "a": a0}, "failed", reason, solver.pose.mode
     ev = best["ev"]
     return {"mean": ev.mean_err_mm, "max": ev.max_err_mm, "a": best["a"]}, state, reason, solver.pose.mode
 
@@ -303,7 +305,27 @@ def plant_cases(args, model_rig, out: Path) -> list[tuple[str, object, list[tupl
     return cases
 
 
+# The benchmark's outside solvers and the module each needs (the ``bench`` extra of pyproject.toml).
+LIBRARIES = {"dfols": ("dfols", "DFO-LS"), "bobyqa": ("pybobyqa", "Py-BOBYQA")}
+
+
+def missing_library(solver_names) -> str:
+    """One line naming the first outside solver whose library is not installed, or ''."""
+    import importlib.util
+
+    for name in solver_names:
+        module, package = LIBRARIES.get(name, (None, None))
+        if module and importlib.util.find_spec(module) is None:
+            return (f"bench/solvers.py: solver {name!r} needs {package} (module {module!r}), which is not installed: "
+                    "pip install -e '.[bench]'")
+    return ""
+
+
 def cmd_run(args) -> int:
+    missing = missing_library(args.solvers.split(","))
+    if missing:
+        print(missing, file=sys.stderr)
+        return 2
     model_rig = load_rig(rig_path(args.rig), calibration=True)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
