@@ -290,6 +290,7 @@ class ResidualSolver(Solver):
         self.model_solves = 0
         self.model_s = 0.0
         self.stall_from = 0  # index into ``predicted`` of the first step the stall rule counts
+        self._remeasured: list[np.ndarray] = []  # bases J was measured afresh from after a stall
 
     # pose ---------------------------------------------------------------------------------------------
     def _setup_pose(self, rec: Record) -> None:
@@ -379,15 +380,50 @@ class ResidualSolver(Solver):
         floor = noise_floor_mm2(ev, self.noise_mm)
         if pred <= floor:
             return f"predicted gain {pred:.3g} mm² below the noise floor {floor:.3g} mm²"
-        n = self.STALL_STEPS
-        if len(self.predicted) - self.stall_from >= n:
-            gained = self.predicted[-n]["base_D_before_mm2"] - ev.D
-            if gained <= floor:
-                return (f"the last {n} steps gained {gained:.3g} mm² together, not above the noise floor "
-                        f"{floor:.3g} mm² (predicted {sum(p['predicted_gain_mm2'] for p in self.predicted[-n:]):.3g})")
+        stall = self._stall_reason(ev)
+        if stall:
+            return stall
         if float(np.max(np.abs(da))) < 1e-3:
             return "the step moves no chamber by 0.001 kPa"
         return ""
+
+    def _stall_reason(self, ev: Evaluation) -> str:
+        """Why the last STALL_STEPS steps count as a stall (together no gain above the noise floor), or ''."""
+        n, floor = self.STALL_STEPS, noise_floor_mm2(ev, self.noise_mm)
+        if len(self.predicted) - self.stall_from < n:
+            return ""
+        gained = self.predicted[-n]["base_D_before_mm2"] - ev.D
+        if gained > floor:
+            return ""
+        return (f"the last {n} steps gained {gained:.3g} mm² together, not above the noise floor "
+                f"{floor:.3g} mm² (predicted {sum(p['predicted_gain_mm2'] for p in self.predicted[-n:]):.3g})")
+
+    # A trial within this of a point already measured (every chamber) would show nothing new.
+    REPEAT_KPA = 0.01
+    # A predicted gain above this many noise floors is a clear one: a step that promised it and made
+    # things worse, or that leads back to a measured point, says J is wrong there.
+    CLEAR_GAIN_FLOORS = 5.0
+
+    def _clear_gain(self, pred: float, ev: Evaluation) -> bool:
+        return pred > self.CLEAR_GAIN_FLOORS * noise_floor_mm2(ev, self.noise_mm)
+
+    def _repeat_reason(self, pred: float, ev: Evaluation) -> str:
+        return (f"the step leads back to a point already measured (predicted gain {pred:.3g} mm², the noise floor "
+                f"{noise_floor_mm2(ev, self.noise_mm):.3g} mm²)")
+
+    def _measured_before(self, a: np.ndarray) -> bool:
+        return any(float(np.max(np.abs(h.a_kpa - a))) <= self.REPEAT_KPA for h in self.history)
+
+    def _remeasure_tried(self, base: Record) -> bool:
+        """Has J been measured afresh by probes of every chamber from (nearly) this base?"""
+        return any(float(np.max(np.abs(a - base.a_kpa))) <= self.options.min_step_kpa for a in self._remeasured)
+
+    def _remeasure(self):
+        """Generator: steps the rig did not bear out (a stall) mean J is wrong here: probe every chamber
+        afresh from the base, once per base, and go on with what they show."""
+        self._remeasured.append(self.base.a_kpa.copy())
+        yield from self._probe([i for i in range(self.k) if self.hi[i] > self.lo[i]], climb_worse=False)
+        self.stall_from = len(self.predicted)
 
     def _note_prediction(self, rec: Record, pred: float, d_before: float) -> None:
         rec = next((h for h in reversed(self.history) if h.actuation == rec.actuation), rec)  # as re-read at its pose
@@ -422,16 +458,29 @@ class ResidualSolver(Solver):
                      "predicted": list(self.predicted)}
         return res
 
-    def _answered(self, base: Record, probe: Record, chamber: int) -> bool:
-        """Did the skin over this chamber move measurably? Median over its region (robust to the
-        spline's jitter in holes and at the flanks), against response_min_mm per Δ and the scan noise."""
-        region = (self.objective.weights[:, chamber] > 0) & self.objective.mask
-        disp_mm = np.linalg.norm(probe.obs.points_m - base.obs.points_m, axis=1)[region] * 1000.0
-        dp = float(np.max(np.abs(probe.a_kpa - base.a_kpa)))
-        need = self.options.response_min_mm * min(1.0, dp / self.options.delta_kpa)
+    def _moved_mm(self, move_mm: np.ndarray) -> float:
+        """How far the skin moved, from the movement of each counted sample (mm): the largest over the
+        chambers' regions of the median in the region. The median is robust to the spline's jitter in
+        holes and at the flanks; the largest over every region, not the probed chamber's own, because a
+        channel may drive another chamber than the rig file says (a rig wired in another order) — judged
+        on its own region, such a probe would look flat and its floor would climb past the answer."""
+        regions = (self.objective.weights[self.objective.mask] > 0).T
+        return max((float(np.median(move_mm[reg])) for reg in regions if reg.any()), default=0.0)
+
+    def _response_need_mm(self, dp_kpa: float) -> float:
+        """The movement a change of ``dp_kpa`` must make to count as answered: response_min_mm per Δ,
+        and at least six times the scan noise."""
+        need = self.options.response_min_mm * min(1.0, dp_kpa / self.options.delta_kpa)
         if np.isfinite(self.noise_mm):
             need = max(need, 6.0 * self.noise_mm)
-        return float(np.median(disp_mm)) > need
+        return need
+
+    def _answered(self, base: Record, probe: Record, chamber: int) -> bool:
+        """Did the skin move measurably between the base and a probe of ``chamber`` (see ``_moved_mm``)?"""
+        counted = self.objective.mask
+        disp_mm = np.linalg.norm(probe.obs.points_m[counted] - base.obs.points_m[counted], axis=1) * MM_PER_M
+        dp = float(np.max(np.abs(probe.a_kpa - base.a_kpa)))
+        return self._moved_mm(disp_mm) > self._response_need_mm(dp)
 
     def _probe(self, chambers=None, climb_worse: bool = True):
         """J = ∂r/∂a from one forward probe per chamber; a probe the skin does not answer moves the base up
@@ -457,7 +506,12 @@ class ResidualSolver(Solver):
                 self._probe_norm[i] = max(self._probe_norm[i], float(np.linalg.norm(self.jac[:, i])))
                 xi, ev = self._fit(rec.obs)
                 as_good = climb_worse or ev.D <= self.base_eval.D + noise_floor_mm2(self.base_eval, self.noise_mm)
-                if h > 0 and not self._answered(base, rec, i) and as_good and rec.a_kpa[i] < self.hi[i]:
+                # the flat range of pre-tension starts at the chamber's lower limit: only a chamber not
+                # above the top of its known flat range climbs (a flat probe from higher up shows a rig
+                # that does not answer there, not a plateau to walk through)
+                on_plateau = base.a_kpa[i] <= self.floor_kpa[i] + 1e-9
+                if (h > 0 and on_plateau and not self._answered(base, rec, i) and as_good
+                        and rec.a_kpa[i] < self.hi[i]):
                     # flat: the probe is as good as the base; climb there and probe again
                     self.floor_kpa[i] = rec.a_kpa[i]
                     self._set_pose(xi, rec, ev)
@@ -488,6 +542,13 @@ class LmSolver(ResidualSolver):
             ev = self.base_eval
             da, dxi, pred = self._step(ev.r, self.jac, ev)
             why = self._should_stop(pred, ev, da)
+            repeat = not why and self._measured_before(self.base.a_kpa + da)
+            if repeat:
+                why = self._repeat_reason(pred, ev)
+            if why and (self._stall_reason(ev) or repeat and self._clear_gain(pred, ev)) \
+                    and not self._remeasure_tried(self.base):
+                yield from self._remeasure()
+                continue
             if why:
                 # Before stopping: a chamber whose column has faded far below what its probe measured
                 # may sit on a plateau (below its opening, or under a stacked chamber's pressure) where
@@ -540,8 +601,6 @@ class ModelSolver(ResidualSolver):
     # A chamber counts as seen along the measured pairs when its unit vector lies in their span up to
     # this share (the norm of what is left after projecting onto the span).
     SPAN_LEFT = 0.5
-    # The weight of a measured pair in the correction E falls by this factor per actuation since.
-    PAIR_DECAY = 0.7
 
     def __init__(self, *args, predictor=None, **kwargs) -> None:
         super().__init__(*args, **kwargs)
@@ -555,6 +614,8 @@ class ModelSolver(ResidualSolver):
         self._probed: list[tuple[int, np.ndarray]] = []  # (chamber, the base it was probed from)
         self._joint: list[np.ndarray] = []  # bases a joint look was taken from
         self.planning: list[dict] = []  # per actuation: the model's solves and seconds spent before it
+        self._m_base: Record | None = None  # where the model's Jacobian ``_m_jac`` was last taken
+        self._m_jac: np.ndarray | None = None
 
     def _sync_counts(self) -> None:
         self.model_solves, self.model_s = self.model.solves, self.model.compute_s
@@ -576,13 +637,9 @@ class ModelSolver(ResidualSolver):
         return rms <= max(self.MATCH_SIGMAS * self.noise_mm, self.MATCH_MM)
 
     def _column_answers(self, chamber: int) -> bool:
-        """Does J say the skin over this chamber moves measurably for a probe (as ``_answered`` judges a probe)?"""
-        region = (self.objective.weights[:, chamber] > 0) & self.objective.mask
+        """Does J say the skin moves measurably for a probe of this chamber (as ``_answered`` judges a probe)?"""
         move_mm = np.linalg.norm(self.jac[:, chamber].reshape(-1, 6)[:, :3], axis=1) * self.options.probe_kpa
-        need = self.options.response_min_mm * min(1.0, self.options.probe_kpa / self.options.delta_kpa)
-        if np.isfinite(self.noise_mm):
-            need = max(need, 6.0 * self.noise_mm)
-        return float(np.median(move_mm[region[self.objective.mask]])) > need
+        return self._moved_mm(move_mm) > self._response_need_mm(self.options.probe_kpa)
 
     def _unseen(self) -> list[int]:
         """Chambers to probe before the job may stop: the fewest that, with the measured pairs near the
@@ -673,18 +730,19 @@ class ModelSolver(ResidualSolver):
         # the model's slope at the base: the plan's own (Broyden-updated) Jacobian where it ended (its
         # pressure part hardly depends on the small change of pose the scan's fit makes)
         same = plan_jac is not None and np.allclose(self.base.a_kpa, a_plan)
-        m_base, m_jac = self.base, plan_jac if same else self.model.jac_a(self.base.a_kpa, self.xi)
+        self._m_base = self.base
+        self._m_jac = plan_jac if same else self.model.jac_a(self.base.a_kpa, self.xi)
+        # the measured slope at the base: the model's to begin with, then corrected by what the rig shows
+        # (probes set their columns, measured pairs the multi-secant update)
+        self.jac = self._m_jac.copy()
         self._probe_norm = np.zeros(self.k)
         while True:
-            base = self.base
-            if base is not m_base:  # the model's Jacobian carried to the new base by its own secant
-                m_jac = secant_update(m_jac, (base.a_kpa - m_base.a_kpa)[None],
-                                      (self._model_r(base.a_kpa) - self._model_r(m_base.a_kpa))[None], reg=1e-12)
-                m_base = base
+            self._carry()
+            base, m_jac = self.base, self._m_jac
             r_meas = self._r(base)
             offset = r_meas - self._model_r(base.a_kpa)
-            corr = self._correction(base, offset)
-            self.jac = m_jac + corr  # the measured slope: the model's, corrected by every measured pair
+            # first-order consistent at the base: the corrected model has the measured residual and slope
+            corr = self.jac - m_jac
             lo_t = np.maximum(self.floor_kpa, base.a_kpa - self.trust_kpa)
             hi_t = base.a_kpa + self.trust_kpa
             a_new, _, d_pred, _ = self.model.plan(base.a_kpa, self.xi, opts.replan_iters, offset=offset,
@@ -694,6 +752,16 @@ class ModelSolver(ResidualSolver):
             pred = self.base_eval.D - d_pred
             da = a_new - base.a_kpa
             why = self._should_stop(pred, self.base_eval, da)
+            repeat = not why and self._measured_before(base.a_kpa + da)
+            if repeat:
+                why = self._repeat_reason(pred, self.base_eval)
+            if why and (self._stall_reason(self.base_eval) or repeat and self._clear_gain(pred, self.base_eval)) \
+                    and not self._remeasure_tried(base):
+                n = len(self.history)
+                self._probed.extend((i, base.a_kpa.copy()) for i in range(self.k))
+                yield from self._remeasure()
+                self.check_actuations += len(self.history) - n
+                continue
             if why:
                 unseen = self._unseen()
                 if not unseen:
@@ -716,25 +784,28 @@ class ModelSolver(ResidualSolver):
             self._noise(rec.obs)
             self._take(rec, pred)
             self._note_prediction(rec, pred, d_before)
+            self._carry()  # J at the new base before the measured pairs correct it
+            self._secant_from_history()
+            if self.base is base and self._clear_gain(pred, self.base_eval) and not self._remeasure_tried(base):
+                # the rig made it worse where the model promised a clear gain: measure the slope here
+                n = len(self.history)
+                self._probed.extend((i, base.a_kpa.copy()) for i in range(self.k))
+                yield from self._remeasure()
+                self.check_actuations += len(self.history) - n
+
+    def _carry(self) -> None:
+        """Move the model's Jacobian to the current base by its own secant, and the measured J with it
+        (what the rig has shown against the model, J − J_model, is kept)."""
+        base = self.base
+        if base is self._m_base:
+            return
+        m_new = secant_update(self._m_jac, (base.a_kpa - self._m_base.a_kpa)[None],
+                              (self._model_r(base.a_kpa) - self._model_r(self._m_base.a_kpa))[None], reg=1e-12)
+        self.jac = self.jac + (m_new - self._m_jac)
+        self._m_base, self._m_jac = base, m_new
 
     def _model_r(self, a) -> np.ndarray:
         return self.model.evaluate(a, self.xi).r
-
-    def _correction(self, base: Record, offset: np.ndarray) -> np.ndarray:
-        """E: the secant correction of the model's Jacobian from the measured-minus-model changes of
-        every measured point against the base (recent ones weigh more)."""
-        e = np.zeros((len(offset), self.k))
-        pairs_a, pairs_r, w = [], [], []
-        for i, h in enumerate(self.history):
-            da = h.a_kpa - base.a_kpa
-            if h is base or float(np.max(np.abs(da))) < 1e-9:
-                continue
-            pairs_a.append(da)
-            pairs_r.append((self._r(h) - self._model_r(h.a_kpa)) - offset)
-            w.append(self.PAIR_DECAY ** (len(self.history) - 1 - i))
-        if pairs_a:
-            e = secant_update(e, np.array(pairs_a), np.array(pairs_r), np.array(w), reg=1e-3)
-        return e
 
     def result(self):
         res = super().result()

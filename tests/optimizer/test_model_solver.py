@@ -113,3 +113,29 @@ def test_replay_rebuilds_the_checks_exactly(sag_run):
     assert again.ask() is None
     np.testing.assert_allclose(again.result().a_opt_kpa, res.a_opt_kpa)
     assert again.result().extra["check_actuations"] == res.extra["check_actuations"]
+
+
+# Channels 1 and 3 wired to each other's chambers (chamber i is driven by setpoint SWAP.perm[i]), as on
+# cable-net variants 2, 3, 6 and 10: a probe of channel 1 moves the belly (chamber 3), not its own chamber.
+# The setpoint puts the belly above both waists (below them it lies on a plateau: no unique answer).
+SWAP = Warp(perm=(0, 3, 2, 1))
+A_SWAP = np.array([5.0, 7.0, 4.5, 4.0])
+
+
+@pytest.mark.parametrize("name", ["model", "lm"])
+def test_a_rig_wired_in_another_order_is_solved_to_its_setpoint(name):
+    """Before: a probe counted as answered only if the probed chamber's own region moved, so a swapped
+    channel's probes looked flat and its floor climbed towards the limit, a lower bound for every later
+    step; both solvers ended far off (on cable-net variant 2: 4.7x and 8.8x the best reachable)."""
+    rig = _coarse(load_rig(), 400)
+    truth = structural_truth(rig, SWAP)
+    state = truth.skin.solve(A_SWAP)
+    target = Mesh(state.nodes_m.copy(), state.triangles.astype(np.int32), "swapped")
+    predictor = SkinPredictor(rig) if name == "model" else None
+    solver, sampler = setup_solver(rig, target, solver=name, predictor=predictor, pose_mode="fixed",
+                                   max_actuations=30)
+    res = drive(solver, StructuralPlant(rig, warp=SWAP, seed=4), sampler).result
+    assert np.abs(res.a_opt_kpa - A_SWAP).max() < 0.3, (res.a_opt_kpa, res.reason, res.actuations)
+    p = truth.predict(res.a_opt_kpa)
+    assert solver.objective.evaluate(p.points_m, p.normals, solver.pose.pose).mean_err_mm < 0.3
+    assert res.actuations < 30, res.reason
