@@ -630,11 +630,20 @@ class ModelSolver(ResidualSolver):
         """Does the scan of the base bear out the model's prediction of it (within MATCH_SIGMAS σ)?"""
         if not np.isfinite(self.noise_mm) or self.noise_mm <= 0:
             return False
-        c = self._r(base) - self.model.evaluate(base.a_kpa, self.xi).r
-        self._sync_counts()
-        rms = float(np.sqrt(np.mean(np.sum(c.reshape(-1, 6)[:, :3] ** 2, axis=1))))
+        rms = self._mismatch_rms_mm(base)
         self.match.append({"actuation": base.actuation, "mismatch_rms_mm": rms, "noise_mm": self.noise_mm})
         return rms <= max(self.MATCH_SIGMAS * self.noise_mm, self.MATCH_MM)
+
+    def _mismatch_rms_mm(self, base: Record) -> float:
+        c = self._r(base) - self.model.evaluate(base.a_kpa, self.xi).r
+        self._sync_counts()
+        return float(np.sqrt(np.mean(np.sum(c.reshape(-1, 6)[:, :3] ** 2, axis=1))))
+
+    def _model_matches(self, base: Record) -> bool:
+        """``_borne_out`` without the report: does the model predict the base's scan?"""
+        if not np.isfinite(self.noise_mm) or self.noise_mm <= 0:
+            return False
+        return self._mismatch_rms_mm(base) <= max(self.MATCH_SIGMAS * self.noise_mm, self.MATCH_MM)
 
     def _column_answers(self, chamber: int) -> bool:
         """Does J say the skin moves measurably for a probe of this chamber (as ``_answered`` judges a probe)?"""
@@ -745,12 +754,18 @@ class ModelSolver(ResidualSolver):
             corr = self.jac - m_jac
             lo_t = np.maximum(self.floor_kpa, base.a_kpa - self.trust_kpa)
             hi_t = base.a_kpa + self.trust_kpa
-            a_new, _, d_pred, _ = self.model.plan(base.a_kpa, self.xi, opts.replan_iters, offset=offset,
-                                                  correction=corr, anchor=base.a_kpa, lo=lo_t, hi=hi_t,
-                                                  model_jac=m_jac)
+            if not self._model_matches(base):
+                # where the rig does not bear the model out, its curvature misleads (seen on the cable-net
+                # plants: re-plans that crawl, each predicting a fraction of what the rig then gave): a
+                # bounded Levenberg–Marquardt step on the measured slope, the model's Jacobian its prior
+                da, _, pred = self._step(r_meas, self.jac, self.base_eval)
+            else:
+                a_new, _, d_pred, _ = self.model.plan(base.a_kpa, self.xi, opts.replan_iters, offset=offset,
+                                                      correction=corr, anchor=base.a_kpa, lo=lo_t, hi=hi_t,
+                                                      model_jac=m_jac)
+                pred = self.base_eval.D - d_pred
+                da = a_new - base.a_kpa
             self._sync_counts()
-            pred = self.base_eval.D - d_pred
-            da = a_new - base.a_kpa
             why = self._should_stop(pred, self.base_eval, da)
             repeat = not why and self._measured_before(base.a_kpa + da)
             if repeat:
