@@ -117,10 +117,22 @@ class Truth:
         self.params = PoseParams(np.eye(4), np.asarray(centre_m), pose_mode, np.radians(cfg.pose_bound_deg),
                                  float(cfg.pose_bound_mm))
 
-    def error_mm(self, a_kpa) -> tuple[float, float]:
+    def evaluation(self, a_kpa):
         p = self.predictor.predict(a_kpa)
-        _, ev = fit_pose(self.objective, p.points_m, p.normals, self.params, np.zeros(6), iters=10)
+        return fit_pose(self.objective, p.points_m, p.normals, self.params, np.zeros(6), iters=10)[1]
+
+    def error_mm(self, a_kpa) -> tuple[float, float]:
+        ev = self.evaluation(a_kpa)
         return ev.mean_err_mm, ev.max_err_mm
+
+
+def d_scores(truth: Truth, a_opt, best: dict) -> dict:
+    """The objective the solvers minimise, D (positions and normals), on the plant's truth at the solver's
+    result and at the best reachable's pressures, scored by the same objective and pose: √(D / D_best)
+    is the solver's ratio in what it was asked to minimise (in the units of an rms error)."""
+    d_opt, d_best = truth.evaluation(a_opt).D, truth.evaluation(best["a_kpa"]).D
+    return {"true_D_mm2": d_opt, "best_D_mm2": d_best,
+            "ratio_D": float(np.sqrt(d_opt / d_best)) if d_best > 0 else float("nan")}
 
 
 def first_within(errors: list[float], limit: float) -> int | None:
@@ -201,6 +213,7 @@ def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str
            "hardware_s": len(plant.trials) * HARDWARE_S_PER_ACTUATION + (wall - plant.plant_s),
            "trials_inside_limits": bool(np.all(trials >= model_rig.min_kpa() - 1e-12)
                                         and np.all(trials <= model_rig.max_kpa() + 1e-12))}
+    row.update(d_scores(truth, a_opt, best))
     if setpoint_kpa is None:
         setpoint_kpa = reach_manifest().get("bodies", {}).get(body, {}).get("setpoint_kpa")
     if setpoint_kpa is not None:
@@ -352,6 +365,32 @@ def cmd_run(args) -> int:
     return 0
 
 
+def cmd_rescore(args) -> int:
+    """Add the D scores (``d_scores``) to result rows written before they were recorded."""
+    model_rig = load_rig(rig_path(args.rig), calibration=True)
+    for d in args.out:
+        out = Path(d)
+        for path in sorted(out.glob("solve__*.json")):
+            row = json.loads(path.read_text())
+            if "ratio_D" in row:
+                continue
+            plant = row["plant"]
+            plant_rig = (variant_rig(model_rig, int(plant.split("-", 1)[1])) if plant.startswith("cablenet-")
+                         else load_rig(rig_path(plant)))
+            ply = out / "targets" / f"{plant}__{row['body']}.ply"
+            mesh = load_mesh(ply, units="m") if ply.exists() else load_target(row["body"])
+            solver, _ = setup_solver(model_rig, mesh, solver="lm", pose_mode=row["pose_mode"])
+            objective = solver.objective
+            objective.restrict_to_target(np.eye(4))
+            centre = SkinPredictor(model_rig).predict(np.zeros(model_rig.k)).points_m[objective.mask].mean(axis=0)
+            truth = Truth(model_rig, plant_rig, objective, row["pose_mode"], centre)
+            best = json.loads((out / f"reach__{plant}__{row['body']}.json").read_text())
+            row.update(d_scores(truth, row["a_opt_kpa"], best))
+            path.write_text(json.dumps(row, indent=1))
+            print(f"{path.name}: √(D/D_best) {row['ratio_D']:.3f} (mean-error ratio {row['ratio']:.3f})", flush=True)
+    return 0
+
+
 def _fmt(x, spec=".2f"):
     return "—" if x is None else format(x, spec)
 
@@ -408,9 +447,9 @@ def cmd_table(args) -> int:
 def family_table(rows: list[dict], order: list[str]) -> None:
     """One line per solver and target kind over the whole plant family: the issue-24 table."""
     print(f"| targets | solver | cases | median actuations to 1.05× + {ALLOW_MM} mm | reached it | "
-          "median to 1.05× | median ratio | worst ratio (case) | median scan noise mm | median rig min | "
-          "worst rig min |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          "median to 1.05× | median ratio | worst ratio (case) | median √(D/D best) | worst √(D/D best) | "
+          "median scan noise mm | median rig min | worst rig min |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     groups = {}
     for r in rows:
         kind = "reachable" if r["body"].startswith("reach") else "bodies"
@@ -420,10 +459,12 @@ def family_table(rows: list[dict], order: list[str]) -> None:
         to105 = [r["to_1.05"] if r["to_1.05"] is not None else r["budget"] + 1 for r in rs]
         worst = max(rs, key=lambda r: r["ratio"])
         noise = [r["noise_mm"] for r in rs if r.get("noise_mm") is not None]
+        rd = [r["ratio_D"] for r in rs if r.get("ratio_D") is not None]
         rig_min = [r["hardware_s"] / 60 for r in rs]
         print(f"| {kind} | {solver} | {len(rs)} ({len({r['plant'] for r in rs})} plants) | {np.median(allow):.1f} | "
               f"{sum(_within(r, 1.05) is not None for r in rs)}/{len(rs)} | {np.median(to105):.1f} | "
               f"{np.median([r['ratio'] for r in rs]):.3f} | {worst['ratio']:.3f} ({worst['plant']} {worst['body']}) | "
+              f"{_fmt(float(np.median(rd)) if rd else None, '.3f')} | {_fmt(max(rd) if rd else None, '.3f')} | "
               f"{_fmt(float(np.median(noise)) if noise else None, '.3f')} | {np.median(rig_min):.1f} | "
               f"{max(rig_min):.1f} |")
 
@@ -502,6 +543,9 @@ def main(argv=None) -> int:
                    help="every solve's and best reachable's pose (default: the rig's, bounded)")
     t = sub.add_parser("table")
     t.add_argument("out", nargs="+", help="one or more result folders")
+    rs = sub.add_parser("rescore", help="add the D scores to rows written without them")
+    rs.add_argument("out", nargs="+")
+    rs.add_argument("--rig", default="sim")
     w = sub.add_parser("weight")
     w.add_argument("--rig", default="sim")
     w.add_argument("--weights", default="0,0.003,0.3,3,30")
@@ -510,8 +554,8 @@ def main(argv=None) -> int:
     wt = sub.add_parser("weight-table")
     wt.add_argument("out")
     args = p.parse_args(argv)
-    return {"make-reach": cmd_make_reach, "run": cmd_run, "table": cmd_table, "weight": cmd_weight,
-            "weight-table": cmd_weight_table}[args.cmd](args)
+    return {"make-reach": cmd_make_reach, "run": cmd_run, "table": cmd_table, "rescore": cmd_rescore,
+            "weight": cmd_weight, "weight-table": cmd_weight_table}[args.cmd](args)
 
 
 if __name__ == "__main__":

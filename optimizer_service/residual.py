@@ -415,8 +415,10 @@ class ResidualSolver(Solver):
         return any(float(np.max(np.abs(h.a_kpa - a))) <= self.REPEAT_KPA for h in self.history)
 
     def _remeasure_tried(self, base: Record) -> bool:
-        """Has J been measured afresh by probes of every chamber from (nearly) this base?"""
-        return any(float(np.max(np.abs(a - base.a_kpa))) <= self.options.min_step_kpa for a in self._remeasured)
+        """Has J been measured afresh by probes of every chamber from within one probe of this base? (Once
+        per neighbourhood: where a measured J still mispredicts, it is the rig's scatter — a bladder's
+        play, the scan — more than the slope, and probing again would chase it.)"""
+        return any(float(np.max(np.abs(a - base.a_kpa))) <= self.options.probe_kpa for a in self._remeasured)
 
     def _remeasure(self):
         """Generator: steps the rig did not bear out (a stall) mean J is wrong here: probe every chamber
@@ -571,22 +573,26 @@ class LmSolver(ResidualSolver):
 
 
 class ModelSolver(ResidualSolver):
-    """``model``: plan on the rig's skin model, then bounded Levenberg–Marquardt on the *measured*
-    residual, the model's Jacobian the prior that measured secant pairs correct; it stops only where
-    the rig has shown the slope.
+    """``model``: plan on the rig's skin model, then step on the *measured* slope, the model's Jacobian
+    the prior that probes and measured secant pairs correct; it stops only where the rig has shown the
+    slope.
 
     1. Plan on the model (no actuation): bounded Gauss–Newton over (a, ξ) from the given start and
        mid-range; actuate the better plan.
-    2. J = ∂r_model/∂a at the plan (model solves, no actuation). Each step solves the bounded
-       linearised problem on the measured r within the trust region, which the ratio of measured to
-       predicted gain adapts; after each actuation J is corrected by the multi-secant update from the
-       latest measured pairs around the base (Broyden's update for one pair).
+    2. J = ∂r_model/∂a at the plan (the plan's own Jacobian). Probes set their columns; after each
+       actuation the multi-secant update from the latest measured pairs around the base corrects it;
+       carried to a new base with the model's own change of slope. Each step lies in the trust region,
+       which the ratio of measured to predicted gain adapts: where the model predicts the base's scan,
+       a re-plan on the model corrected to the measured residual and slope at the base; elsewhere a
+       bounded Levenberg–Marquardt step on the measured residual with J.
     3. A step predicted to gain less than the noise floor ends the job only if the slope at the base
        has been measured along every chamber: by a measured pair within ``LOOK_RADIUS_PROBES``
        probes of the base, or, for a chamber inflated by at least one probe, by the model's
        prediction of the base being borne out by its scan. Otherwise each chamber not yet seen is
        probed (walking through a flat range as ``lm`` does) and the job goes on with the measured J.
-       Those actuations are counted (``check_actuations``).
+       A step that promised a clear gain and made things worse, a stall, or a step back to a measured
+       point re-measures J by probes from the base (once per base). Those actuations are counted
+       (``check_actuations``).
     """
 
     name = "model"
