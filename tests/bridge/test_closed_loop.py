@@ -109,8 +109,10 @@ def test_overpressure_stops_the_motors_within_one_tick(rig_factory, stack):
     t_inject = emu.sim_time_s
     ticks_before = len(bridge.jitter_s)
     emu.inject_overpressure(0, chest.hard_max_kpa + 2.0)
-    wait_until(lambda: bridge.supervisor.mode == "fault", 2, "over-pressure fault")
-    over = [s for s in list(rec.states) if s.measured_kpa[0] > chest.hard_max_kpa]
+    # the tick's state reaches on_state after its mode has changed (and after its events): wait for the
+    # state itself, not the mode (a snapshot taken at the mode change missed it, fresh-clone run of 9af1e36)
+    over = wait_until(lambda: [s for s in list(rec.states) if s.measured_kpa[0] > chest.hard_max_kpa], 2,
+                      "a state that saw the over-pressure")
     first = over[0]  # the very tick that first saw the pressure already vents and stops
     assert first.mode == "fault" and "overpressure:chest" in first.faults
     assert first.duty[0] == pytest.approx(-1.0) and first.duty[1:] == [0.0, 0.0, 0.0]
