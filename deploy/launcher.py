@@ -357,8 +357,10 @@ class Stack:
                 self._out.line(st.spec.name, f"did not stop within {grace_s:.1f} s: SIGKILL")
                 p.kill()
                 p.wait(5)
-            # whatever the child left in its group goes too
+            # whatever the child left in its group goes too, and is gone when stop() returns (a SIGKILLed
+            # 224 MB skin worker takes a moment to exit: a fresh-clone run found it alive just after)
             _signal_group(p.pid, signal.SIGKILL)
+            _wait_group_gone(p.pid, GROUP_GONE_TIMEOUT_S)
 
     def stop(self) -> None:
         """Stop every service, then the router: the job owner (optimizer) first, given the time its job's end
@@ -570,6 +572,20 @@ def _die_with_parent(launcher_pid: int) -> None:
         _prctl(_PR_SET_PDEATHSIG, int(signal.SIGTERM), 0, 0, 0)
         if os.getppid() != launcher_pid:  # the launcher died before the prctl took effect
             os._exit(1)
+
+
+GROUP_GONE_TIMEOUT_S = 3.0  # how long stop() waits for a SIGKILLed process group to be gone
+
+
+def _wait_group_gone(pgid: int, timeout_s: float) -> None:
+    """Until no process of group ``pgid`` is left (a zombie not yet reaped counts), at most ``timeout_s``."""
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        try:
+            os.killpg(pgid, 0)
+        except (ProcessLookupError, PermissionError):
+            return
+        time.sleep(0.02)
 
 
 def _signal_group(pid: int, sig: int) -> None:
