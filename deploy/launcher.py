@@ -37,6 +37,7 @@ from shared.cliargs import run_folder_problem
 from shared.config import DEFAULT_RIG, RIG_HELP, RigConfig, load_rig
 from shared.errors import ConfigError, MannequinError
 from shared.keys import Keys
+from shared.lifecycle import stop_on_signals
 from shared.session import DEFAULT_ROUTER_ENDPOINT, ServiceSession, make_zenoh_config, open_session
 
 VIRTUAL_SERVICES = ("sim", "bridge", "scanner", "optimizer")
@@ -669,14 +670,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # Ctrl-C ends `up` with 130 as it ends demo and run (a shell's "interrupted"); SIGTERM, a service
     # manager's stop, is a clean stop: 0
-    stop, received = threading.Event(), []
-
-    def on_signal(signum, _frame) -> None:
-        received.append(signum)
-        stop.set()
-
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, on_signal)
+    stop = stop_on_signals()
     try:
         stack.start()
     except MannequinError as exc:
@@ -706,4 +700,4 @@ def main(argv: list[str] | None = None) -> int:
         print("mannequin up: stopped", flush=True)
     if stack.failed_services:
         return 1
-    return EXIT_INTERRUPTED if signal.SIGINT in received else 0
+    return EXIT_INTERRUPTED if signal.SIGINT in stop.received else 0

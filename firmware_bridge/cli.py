@@ -16,7 +16,6 @@ from shared.session import (ServiceAbsent, ServiceSession, add_zenoh_arguments, 
                             zenoh_config_from_args)
 from shared.lifecycle import stop_on_signals, wait_until_stopped
 
-from .safety import VENT_TOL_KPA
 
 
 def build_parser() -> argparse.ArgumentParser:

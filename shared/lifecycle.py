@@ -13,11 +13,24 @@ import threading
 from typing import Callable
 
 
-def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)) -> threading.Event:
+class SignalStop(threading.Event):
+    """A stop event that signals set; ``received`` lists the signals that came, in order (a command's
+    exit status may depend on which: Ctrl-C is 130, a service manager's SIGTERM a clean 0)."""
+
+    def __init__(self):
+        super().__init__()
+        self.received: list[int] = []
+
+    def on_signal(self, signum, _frame=None) -> None:
+        self.received.append(signum)
+        self.set()
+
+
+def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)) -> SignalStop:
     """An event that SIGINT/SIGTERM set (handlers installed here, in the main thread)."""
-    stop = threading.Event()
+    stop = SignalStop()
     for sig in signals:
-        signal.signal(sig, lambda *_: stop.set())
+        signal.signal(sig, stop.on_signal)
     return stop
 
 

@@ -159,7 +159,9 @@ def test_the_job_owner_stops_first_and_gets_its_own_grace(tmp_path):
         == load_rig().jobs.rest_timeout_s + 10.0
 
 
-def test_mannequin_up_cli_supervises_and_stops_on_sigint(tmp_path):
+@pytest.mark.parametrize("sig,code", [(signal.SIGINT, 128 + signal.SIGINT), (signal.SIGTERM, 0)],
+                         ids=["ctrl-c: 130, as demo and run end", "service manager's stop: clean 0"])
+def test_mannequin_up_cli_supervises_and_stops_on_a_signal(tmp_path, sig, code):
     endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
     stack_file = tmp_path / "stack.toml"
     lines = []
@@ -174,8 +176,8 @@ def test_mannequin_up_cli_supervises_and_stops_on_sigint(tmp_path):
         recs = starts(tmp_path / "one.jsonl") + starts(tmp_path / "two.jsonl")
         pids = [r["pid"] for r in recs] + [r["grandchild"] for r in recs]
         assert len(pids) == 4 and all(pid_alive(p) for p in pids)
-        up.popen.send_signal(signal.SIGINT)  # the launcher only, as a terminal's Ctrl-C would reach it
-        assert up.popen.wait(30) == 128 + signal.SIGINT, up.output  # 130, as demo and run end on Ctrl-C
+        up.popen.send_signal(sig)  # the launcher only, as a terminal's Ctrl-C or systemd's stop reaches it
+        assert up.popen.wait(30) == code, up.output
     finally:
         up.stop()
     assert "mannequin up: stopped" in up.output
