@@ -27,10 +27,12 @@ from .pneumatics import ATM_KPA, PneumaticParams, Pneumatics
 FIRMWARE_VERSION = (0, 3, 1)
 DEFAULT_WATCHDOG_MS = 250
 MAX_CATCH_UP_S = 0.05  # wall seconds of simulated time run at once after the emulator thread was late
-# With the motors stopped the thread sleeps until the firmware next has something to send (a report, the
-# watchdog's deadline) or the host writes, at most this long: a wake-up per physics step (500 per second)
-# cost a stack at rest ~12 % of a core. The physics still runs in its fixed steps, in a batch at each
-# wake-up; with a motor running every step gets its own wake-up.
+# The thread sleeps until the firmware next has something to send (a report, the watchdog's deadline) or
+# the host writes, at most this long. The physics runs in its fixed steps, in a batch at each wake-up, up to
+# the moment a command arrives, and the command acts from then on. A wake-up per physics step (500 per
+# second, 1,500 at 3x) cost a stack at rest ~12 % of a core, and in one process with the bridge the
+# wake-ups' turns at the GIL delayed its loop: at load 8 the 3x tracking test overshot 4-6 % (the bound
+# is 5 %) with the bridge's own ticks at most 13 ms late.
 MAX_SLEEP_S = 0.02
 
 
@@ -276,10 +278,7 @@ class Emulator:
         while not self._stop.is_set():
             with self._lock:
                 master = self._master
-                # motors running: every physics step in its own wake-up, as the closed loop was tuned on
-                moving = bool(np.any(self.firmware.duty != 0.0))
-                sleep_s = step_s / self.time_scale if moving else \
-                    min(max(self.firmware.due_in_s(), step_s) / self.time_scale, MAX_SLEEP_S)
+                sleep_s = min(max(self.firmware.due_in_s(), step_s) / self.time_scale, MAX_SLEEP_S)
             r = []
             if master is not None:
                 try:
@@ -288,9 +287,8 @@ class Emulator:
                     r = []
             else:
                 self._stop.wait(0.01)
-            if r:
-                if not moving:  # after a long sleep the physics first catches up: the command acts from now on
-                    sim0_us = self._advance(wall0, sim0_us)
+            if r:  # the physics first catches up: the command acts from now on
+                sim0_us = self._advance(wall0, sim0_us)
                 self._read(master)
             sim0_us = self._advance(wall0, sim0_us)
             with self._lock:
