@@ -642,6 +642,10 @@ def stack_from_args(args: argparse.Namespace) -> Stack:
         if plant.name != rig.name or plant.k != rig.k:
             raise ConfigError(f"--plant-rig {args.plant_rig}: rig {plant.name!r} with {plant.k} chambers, "
                               f"but --rig is {rig.name!r} with {rig.k} (the plant must answer on the same keys)")
+        if plant.serial.port != rig.serial.port:
+            raise ConfigError(f"--plant-rig {args.plant_rig}: the simulation would link its pty at "
+                              f"{plant.serial.port} but the bridge opens {rig.serial.port} (--rig {args.rig}): "
+                              "give both files the same [serial] port")
     services = load_stack_file(args.stack) if args.stack else None
     only = [s.strip() for s in args.only.split(",") if s.strip()] if args.only else None
     if only and services is not None:

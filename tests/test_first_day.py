@@ -13,6 +13,7 @@ import pytest
 from shared.cli import console, main
 from shared.cliargs import writable_folder
 from shared.config import DEFAULT_RIG, load_rig, user_runs_dir
+from tests.support import ROOT
 
 
 def _rig_copy(folder: Path, *, port: int = 7611, extra: str = "") -> Path:
@@ -39,6 +40,24 @@ def test_up_takes_the_rig_files_endpoint_and_hands_the_services_absolute_paths(t
     assert stack.log_dir == tmp_path / "lab" / "logs"
     given = stack_from_args(build_parser().parse_args(["--rig", "copy.toml", "--endpoint", "tcp/127.0.0.1:7000"]))
     assert given.endpoint == "tcp/127.0.0.1:7000"  # the flag still wins
+
+
+def test_up_refuses_a_plant_rig_whose_pty_the_bridge_would_never_open(tmp_path, monkeypatch):
+    """With a rig copy on its own pty, `up --plant-rig` linked the plant's pty at the shipped path while the
+    bridge waited for the copy's, for ever ("waiting for the device")."""
+    from deploy.launcher import build_parser, stack_from_args
+    from shared.errors import ConfigError
+
+    rig = _rig_copy(tmp_path / "lab")
+    rig.write_text(rig.read_text().replace('port = "/tmp/mannequin-sim/tty"', f'port = "{tmp_path / "tty"}"'))
+    plant = ROOT / "deploy" / "rigs" / "plants" / "variant-1.toml"
+    with pytest.raises(ConfigError, match=r"link its pty at /tmp/mannequin-sim/tty but the bridge opens .*tty"):
+        stack_from_args(build_parser().parse_args(["--rig", str(rig), "--plant-rig", str(plant)]))
+    same = tmp_path / "plant.toml"
+    same.write_text(plant.read_text().replace('port = "/tmp/mannequin-sim/tty"', f'port = "{tmp_path / "tty"}"'))
+    stack = stack_from_args(build_parser().parse_args(["--rig", str(rig), "--plant-rig", str(same)]))
+    sim = next(s for s in stack.specs if s.name == "sim")
+    assert str(same) in sim.argv
 
 
 def test_run_folders_default_to_the_per_user_data_folder_wherever_the_rig_file_lies(tmp_path, monkeypatch):
