@@ -104,6 +104,10 @@ class Message(msgspec.Struct, kw_only=True):
 
     schema: int = SCHEMA_VERSION
 
+    def check_received(self) -> None:
+        """Checks too costly to repeat at construction (a pass over a large array), run by :func:`decode`:
+        raise ValueError naming the field. Most messages check everything in ``__post_init__``."""
+
     def __post_init__(self) -> None:
         if self.schema != SCHEMA_VERSION:
             raise ValueError(
@@ -299,8 +303,14 @@ class CloudFrame(Message):
 
     def __post_init__(self) -> None:
         super().__post_init__()
+        _check_array(self.points, "points", cols=3, kinds="f", finite=False)
+        _check_array(self.normals, "normals", cols=3, kinds="f", rows=self.points.shape[0], finite=False)
+
+    def check_received(self) -> None:
+        """Every coordinate and normal finite (a pass over the data, so :func:`decode` runs it once on what
+        arrives rather than every sender on what it builds: the scanner's clouds are finite by construction)."""
         _check_array(self.points, "points", cols=3, kinds="f")
-        _check_array(self.normals, "normals", cols=3, kinds="f", rows=self.points.shape[0])
+        _check_array(self.normals, "normals", cols=3, kinds="f")
 
     def points_np(self) -> np.ndarray:
         return self.points.to_numpy()
@@ -332,6 +342,10 @@ class CaptureReply(Message):
     ok: bool
     reason: Text = ""
     frame: CloudFrame | None = None
+
+    def check_received(self) -> None:
+        if self.frame is not None:
+            self.frame.check_received()
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -524,6 +538,23 @@ def encode(message: msgspec.Struct) -> bytes:
     return _encoder.encode(message)
 
 
+class BufferedEncoder:
+    """Encodes messages into one buffer it keeps, for a stream of large messages (clouds).
+
+    ``encode`` writes into memory the last message already touched, at its final size, where
+    :func:`encode` grows a new buffer for each message (a 4.8 MB cloud: several reallocations and fresh
+    pages each time). The returned buffer is overwritten by the next call: hand it to something that
+    copies it (a Zenoh put does) before encoding again. One encoder per thread.
+    """
+
+    def __init__(self) -> None:
+        self._buffer = bytearray()
+
+    def encode(self, message: msgspec.Struct) -> bytearray:
+        _encoder.encode_into(message, self._buffer)
+        return self._buffer
+
+
 @lru_cache(maxsize=None)
 def _decoder(type_: Any) -> msgspec.msgpack.Decoder:
     return msgspec.msgpack.Decoder(type_)
@@ -562,13 +593,19 @@ def decode(payload: bytes | bytearray | memoryview, type_: Any):
         raise PayloadError(f"{_type_name(type_)}: payload of {len(payload)} bytes is larger than the {cap} bytes "
                            "this message can need: refused without decoding")
     try:
-        return _decoder(type_).decode(payload)
+        message = _decoder(type_).decode(payload)
     except msgspec.ValidationError as exc:
         raise PayloadError(f"{_type_name(type_)}: invalid field: {exc}") from None
     except msgspec.DecodeError as exc:
         raise PayloadError(f"{_type_name(type_)}: payload does not decode: {exc}") from None
     except (ValueError, TypeError, OverflowError) as exc:  # defensive: msgspec normally wraps these
         raise PayloadError(f"{_type_name(type_)}: invalid payload: {exc}") from None
+    if isinstance(message, Message):
+        try:
+            message.check_received()
+        except ValueError as exc:
+            raise PayloadError(f"{_type_name(type_)}: invalid field: {exc}") from None
+    return message
 
 
 def to_builtins(message: msgspec.Struct) -> Any:

@@ -125,6 +125,28 @@ def test_non_finite_points_are_rejected():
         m.decode(msgspec.msgpack.encode(d), m.CloudFrame)
 
 
+def test_a_non_finite_cloud_is_rejected_where_it_arrives_also_inside_a_capture_reply():
+    nr = np.ones((4, 3), np.float32)
+    nr[3, 0] = np.nan
+    frame = m.CloudFrame(seq=1, stamp_ns=1, frame_id="mannequin", source="virtual",
+                         points=m.NDArray.from_numpy(np.zeros((4, 3), np.float32)), normals=m.NDArray.from_numpy(nr))
+    with pytest.raises(PayloadError, match=r"CloudFrame: invalid field: `normals` holds a non-finite value at flat index 9"):
+        m.decode(m.encode(frame), m.CloudFrame)
+    with pytest.raises(PayloadError, match=r"CaptureReply: invalid field: `normals` holds a non-finite"):
+        m.decode(m.encode(m.CaptureReply(ok=True, frame=frame)), m.CaptureReply)
+    m.decode(m.encode(m.CaptureReply(ok=False, reason="busy")), m.CaptureReply)  # no frame: nothing to check
+
+
+def test_the_buffered_encoder_gives_the_same_bytes_and_reuses_its_buffer():
+    enc = m.BufferedEncoder()
+    big, small = cloud(500), cloud(3, seed=1)
+    first = enc.encode(big)
+    assert bytes(first) == m.encode(big)
+    again = enc.encode(small)
+    assert again is first and bytes(again) == m.encode(small)  # the same buffer, now the smaller message
+    assert m.decode(bytes(again), m.CloudFrame) == m.decode(m.encode(small), m.CloudFrame)
+
+
 def test_out_of_range_pressure_and_capture_fields():
     with pytest.raises(PayloadError, match=r"pressure_kpa\[1\]"):
         m.decode(msgspec.msgpack.encode({"pressure_kpa": [1.0, 5000.0]}), m.SetpointRequest)
