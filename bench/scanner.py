@@ -10,13 +10,16 @@ send stamp → received and decoded. Rate: 40 frames back to back, frames receiv
 Processing: ``process_cloud`` with the sim rig's settings on a noisy core-mesh cloud of each size,
 against one Open3D voxel downsampling of the same cloud (a step every pipeline pays) as baseline.
 ``--stages``: per-stage wall and CPU time on a frame of the virtual scanner
-(the sim rig's camera on the core), its ray-cast, and the fusion of 3 frames a capture does.
+(the sim rig's camera on the core), its ray-cast, the fusion of 3 frames a capture does, the live view's
+path and the library alternatives tried. ``--accuracy``: processed scans of a sphere (1 % flying
+pixels) against the sphere.
 
 ``--load``: a scanner service with the virtual source (surfaces from tests/scanner/surface_pub.py,
 a router between them), captures of 3 fused frames back to back, then with two spinning processes
 (``python3 -c 'while 1: pass'``, killed afterwards), then again without: capture latency, captures per
-second and the frames per second the scanner acquired. ``--code DIR`` runs the scanner from another
-checkout (e.g. the code before a change) for a same-run comparison.
+second, the frames per second the scanner acquired and the scanner process's CPU seconds. ``--gap S``
+pauses between captures (a job's actuation settling in between). ``--code DIR`` runs the scanner from
+another checkout (e.g. the code before a change) for a same-run comparison.
 """
 
 from __future__ import annotations
@@ -30,6 +33,7 @@ import threading
 import time
 from pathlib import Path
 
+import msgspec
 import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,6 +45,8 @@ from shared.keys import Keys  # noqa: E402
 
 OURS, RAW = Keys("bench").scanner_cloud, Keys("benchraw").scanner_cloud
 LAT_N, LAT_HZ, RATE_N = 30, 4.0, 40
+SPHERE_FLYING = 0.01  # --accuracy: share of flying pixels, ten times the sim rig's
+SPHERE_RESOLUTION = 200  # --accuracy: facets of the sphere mesh (chord error ~12 um at 0.1 m)
 
 
 def _conf(listen=None, connect=None):
@@ -123,12 +129,13 @@ def run_pair(n: int, mode: str, phase: str) -> dict:
     raw_body = points.tobytes() + normals.tobytes()
     t0 = time.monotonic()
     encode_ms = []
+    encoder = msg.BufferedEncoder()  # as the scanner service's live stream encodes
     for i in range(count):
         t_enc = time.perf_counter()
         if mode == "ours":
             frame = msg.CloudFrame(seq=i, stamp_ns=time.time_ns(), frame_id="mannequin", source="bench",
                                    points=msg.NDArray.from_numpy(points), normals=msg.NDArray.from_numpy(normals))
-            payload = msg.encode(frame)
+            payload = encoder.encode(frame)
         else:
             payload = time.time_ns().to_bytes(8, "little") + raw_body
         encode_ms.append((time.perf_counter() - t_enc) * 1e3)
@@ -188,24 +195,32 @@ class _Clock:
 
 
 def stage_times(reps: int = 5) -> dict[str, tuple[float, float]]:
-    """Median (wall ms, CPU ms) per stage on frames of the virtual scanner looking at the core mesh."""
+    """Median (wall ms, CPU ms) per stage on frames of the virtual scanner looking at the core mesh, with
+    the library alternatives measured for the two neighbour searches and the voxel step."""
     import open3d as o3d
+    from scipy.spatial import cKDTree
 
     from scanner_service.processing import (crop_mask, downsample_to_budget, estimate_normals, fuse_frames,
-                                            process_cloud, remove_statistical_outliers)
-    from scanner_service.service import FUSE_CELL_M, LIVE_MAX_POINTS
+                                            process_cloud, remove_statistical_outliers, view_cloud)
+    from scanner_service.service import FUSE_CELL_M, LIVE_MAX_POINTS, LIVE_VOXEL_M
     from shared.geometry import bodies_dir, load_mesh
     from shared.transforms import transform_points
     from simulation.virtual_scanner import VirtualScanner
 
     cfg = load_rig().scanner
+    plant_cfg = msgspec.structs.replace(cfg, normals_radius_m=0.0)  # SimPlant's: no normals
     mesh = load_mesh(bodies_dir() / "mannequin_base_roi.ply")
     scanner = VirtualScanner(cfg)
     scanner.scan_mesh(mesh)  # builds the scene
+    eye = cfg.extrinsic_np()[:3, 3]
     rows: dict[str, list] = {}
+    counts = []
 
     def add(name, value):
         rows.setdefault(name, []).append(value)
+
+    def tensor(p):
+        return o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(p)))
 
     for i in range(reps):
         c = _Clock()
@@ -216,33 +231,101 @@ def stage_times(reps: int = 5) -> dict[str, tuple[float, float]]:
         fused = fuse_frames(frames, FUSE_CELL_M, "median")
         add("fuse 3 frames (a capture)", c.lap())
         process_cloud(fused, cfg, seed=i)
-        add("process the fused cloud (a capture)", c.lap())
+        add("process_cloud of the fused cloud (a capture)", c.lap())
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw)).voxel_down_sample(cfg.voxel_m)
         add("baseline: voxel downsampling of the raw frame", c.lap())
         process_cloud(raw, cfg, seed=i)
-        add("process_cloud", c.lap())
-        process_cloud(raw, cfg, seed=i, max_points=LIVE_MAX_POINTS)
-        add(f"process_cloud, live budget {LIVE_MAX_POINTS:,}", c.lap())
+        add("process_cloud of a raw frame", c.lap())
+        process_cloud(raw, plant_cfg, seed=i)
+        add("process_cloud without normals (SimPlant's scan)", c.lap())
+        view_cloud(raw, cfg, voxel_m=LIVE_VOXEL_M, max_points=LIVE_MAX_POINTS, seed=i)
+        add(f"view_cloud (the live view, {LIVE_VOXEL_M * 1e3:g} mm voxels)", c.lap())
         pts = transform_points(cfg.extrinsic_np(), raw)
         pts = pts[crop_mask(pts, cfg.crop_min_m, cfg.crop_max_m)]
         add("  extrinsic + crop", c.lap())
-        cropped = len(pts)
+        cropped = pts
         pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
-        add("  outlier removal (every cropped point)", c.lap())
+        add("  process_cloud: outlier removal (Open3D, every cropped point)", c.lap())
+        inliers = pts
         pts, _ = downsample_to_budget(pts, cfg.voxel_m, cfg.max_points, i)
-        add("  voxel budget", c.lap())
-        estimate_normals(pts, cfg.normals_radius_m, cfg.extrinsic_np()[:3, 3])
-        add("  normals", c.lap())
-        add(f"points: raw {len(raw)}, cropped {cropped}, budgeted {len(pts)}", (0.0, 0.0))
+        add("  process_cloud: voxel budget", c.lap())
+        estimate_normals(pts, cfg.normals_radius_m, eye)
+        add("  process_cloud: normals (Open3D, budgeted points)", c.lap())
+        budgeted = pts
+        view, _ = downsample_to_budget(cropped, LIVE_VOXEL_M, LIVE_MAX_POINTS, i)
+        add("  view_cloud: voxels", c.lap())
+        view = view[remove_statistical_outliers(view, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
+        add("  view_cloud: outlier removal (the view's points)", c.lap())
+        estimate_normals(view, cfg.normals_radius_m, eye)
+        add("  view_cloud: normals", c.lap())
+        tensor(cropped).remove_statistical_outliers(cfg.outlier_neighbors, cfg.outlier_std_ratio)
+        add("  tried: outlier removal, Open3D tensor API", c.lap())
+        d, _ = cKDTree(cropped).query(cropped, k=cfg.outlier_neighbors, workers=2)
+        mean_d = d.mean(axis=1)
+        _ = mean_d < mean_d.mean() + cfg.outlier_std_ratio * mean_d.std(ddof=1)
+        add("  tried: outlier removal, scipy cKDTree (workers=2)", c.lap())
+        tensor(inliers).voxel_down_sample(cfg.voxel_m)
+        add("  tried: voxel, Open3D tensor API", c.lap())
+        tensor(budgeted).estimate_normals(max_nn=16, radius=cfg.normals_radius_m)
+        add("  tried: normals, Open3D tensor API", c.lap())
+        counts.append((len(raw), len(cropped), len(budgeted), len(view)))
+    print("points (medians): raw {}, cropped {}, budgeted {}, view {}".format(*np.median(counts, axis=0).astype(int)))
     return {k: tuple(np.median(np.array(v), axis=0)) for k, v in rows.items()}
+
+
+def sphere_accuracy(frames: int = 3, radius_m: float = 0.1) -> list[dict]:
+    """Processed scans of a sphere (the sim rig's camera, 1 % flying pixels) against the sphere itself:
+    distance of the points to it, normal angle to the radius, points more than 1 mm off."""
+    import open3d as o3d
+
+    from scanner_service.processing import fuse_frames, process_cloud, view_cloud
+    from scanner_service.service import FUSE_CELL_M, LIVE_MAX_POINTS, LIVE_VOXEL_M
+    from simulation.virtual_scanner import VirtualScanner
+
+    rig = load_rig().scanner
+    cfg = msgspec.structs.replace(rig, virtual=msgspec.structs.replace(rig.virtual, outliers=SPHERE_FLYING))
+    centre = np.array([0.0, 0.06, 0.15])  # mannequin frame, inside the crop box, 0.75 m below the scanner
+    sphere = o3d.geometry.TriangleMesh.create_sphere(radius_m, resolution=SPHERE_RESOLUTION).translate(centre)
+    v, t = np.asarray(sphere.vertices), np.asarray(sphere.triangles)
+    scanner = VirtualScanner(cfg)
+    runs = {"process_cloud, raw frame": [], "process_cloud, 3-frame median capture": [],
+            f"view_cloud, raw frame ({LIVE_VOXEL_M * 1e3:g} mm)": []}
+    for f in range(frames):
+        raw = scanner.scan(v, t, frame=f)
+        fused = fuse_frames([raw] + [scanner.scan(v, t, frame=frames + 2 * f + k) for k in range(2)], FUSE_CELL_M)
+        runs["process_cloud, raw frame"].append(process_cloud(raw, cfg, seed=f))
+        runs["process_cloud, 3-frame median capture"].append(process_cloud(fused, cfg, seed=f))
+        runs[f"view_cloud, raw frame ({LIVE_VOXEL_M * 1e3:g} mm)"].append(
+            view_cloud(raw, cfg, voxel_m=LIVE_VOXEL_M, max_points=LIVE_MAX_POINTS, seed=f))
+    out = []
+    for name, clouds in runs.items():
+        p = np.vstack([c.points for c in clouds])
+        n = np.vstack([c.normals for c in clouds])
+        r = p - centre
+        dist = np.abs(np.linalg.norm(r, axis=1) - radius_m)
+        cos = np.einsum("ij,ij->i", n, r / np.linalg.norm(r, axis=1, keepdims=True))
+        angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
+        out.append({"run": name, "points": len(p) // frames, "median_um": float(np.median(dist)) * 1e6,
+                    "normal_p50_deg": float(np.median(angle)), "normal_p90_deg": float(np.percentile(angle, 90)),
+                    "off_1mm_pct": float((dist > 0.001).mean()) * 100})
+    return out
 
 
 def _spinners(n: int) -> list[subprocess.Popen]:
     return [subprocess.Popen(["python3", "-c", "while 1: pass"]) for _ in range(n)]
 
 
-def capture_load(code: Path, captures: int = 8, n_frames: int = 3) -> list[dict]:
-    """Phases idle / two spinners / idle again against one scanner service with the virtual source."""
+def _cpu_s(pid: int) -> float:
+    """CPU seconds (user + system) a process has used so far."""
+    import os
+
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def capture_load(code: Path, captures: int = 8, n_frames: int = 3, gap_s: float = 0.0) -> list[dict]:
+    """Phases idle / two spinners / idle again against one scanner service with the virtual source;
+    ``gap_s`` between captures (a job's actuation settling in between)."""
     import os
     import tempfile
 
@@ -274,16 +357,18 @@ def capture_load(code: Path, captures: int = 8, n_frames: int = 3) -> list[dict]
             spinners = _spinners(spin)
             try:
                 time.sleep(2.0)  # let the spinners take their share
-                st0, t0 = client.status(session, keys).info, time.monotonic()
+                st0, t0, cpu0 = client.status(session, keys).info, time.monotonic(), _cpu_s(procs[-1].popen.pid)
                 lat, failed = [], 0
-                for _ in range(captures):
+                for i in range(captures):
+                    if i and gap_s:
+                        time.sleep(gap_s)
                     t = time.monotonic()
                     reply = client.capture(session, keys, n_frames=n_frames, timeout_s=30.0, requester="optimizer")
                     if reply.ok:
                         lat.append(time.monotonic() - t)
                     else:
                         failed += 1
-                st1, t1 = client.status(session, keys).info, time.monotonic()
+                st1, t1, cpu1 = client.status(session, keys).info, time.monotonic(), _cpu_s(procs[-1].popen.pid)
                 load = os.getloadavg()[0]
             finally:
                 for sp in spinners:
@@ -293,7 +378,8 @@ def capture_load(code: Path, captures: int = 8, n_frames: int = 3) -> list[dict]
                         "p50_s": float(np.median(lat)) if lat else float("nan"),
                         "max_s": float(np.max(lat)) if lat else float("nan"),
                         "captures_per_s": len(lat) / (t1 - t0),
-                        "frames_per_s": (st1["frames"] - st0["frames"]) / (t1 - t0), "load": load})
+                        "frames_per_s": (st1["frames"] - st0["frames"]) / (t1 - t0), "load": load,
+                        "scanner_cpu_s": cpu1 - cpu0, "frames": st1["frames"] - st0["frames"]})
             print(json.dumps(out[-1]), flush=True)
     finally:
         session.close()
@@ -316,26 +402,41 @@ def main(argv=None) -> int:
     p.add_argument("--sizes", type=int, nargs="+", default=[50_000, 200_000, 500_000])
     p.add_argument("--out", help="append the results to this Markdown file")
     p.add_argument("--stages", action="store_true", help="per-stage times on virtual scanner frames, then exit")
+    p.add_argument("--accuracy", action="store_true", help="processed scans of a sphere against the sphere, then exit")
     p.add_argument("--load", action="store_true", help="captures with and without two spinning processes, then exit")
     p.add_argument("--code", type=Path, default=ROOT, help="--load: the checkout the scanner service runs from")
+    p.add_argument("--gap", type=float, default=0.0, metavar="S", help="--load: seconds between captures")
+    p.add_argument("--captures", type=int, default=8, help="--load: captures per phase")
     p.add_argument("--transport-only", action="store_true", help="leave out the processing columns")
     args = p.parse_args(argv)
     if args.recv:
         return receiver(args.recv[0], args.recv[1], int(args.recv[2]))
     if args.stages:
         print(f"Machine: {machine()}")
-        print("| stage | wall ms | CPU ms |\n| --- | --- | --- |")
-        for name, (wall, cpu) in stage_times().items():
-            print(f"| {name} | {wall:.1f} | {cpu:.1f} |")
+        times = stage_times()
+        base = times["baseline: voxel downsampling of the raw frame"][1]
+        print("| stage | wall ms | CPU ms | CPU / baseline |\n| --- | --- | --- | --- |")
+        for name, (wall, cpu) in times.items():
+            print(f"| {name} | {wall:.1f} | {cpu:.1f} | {cpu / base:.1f}x |")
+        return 0
+    if args.accuracy:
+        print(f"Machine: {machine()}")
+        print("| run | points | median distance um | normal error p50 / p90 deg | points > 1 mm off |")
+        print("| --- | --- | --- | --- | --- |")
+        for r in sphere_accuracy():
+            print(f"| {r['run']} | {r['points']:,} | {r['median_um']:.0f} | {r['normal_p50_deg']:.2f} / "
+                  f"{r['normal_p90_deg']:.2f} | {r['off_1mm_pct']:.3f} % |")
         return 0
     if args.load:
         print(f"Machine: {machine()}; scanner code: {args.code}")
-        rows = capture_load(args.code.resolve())
-        print("| phase | load avg | captures ok / failed | latency p50 / max s | captures/s | frames/s acquired |")
-        print("| --- | --- | --- | --- | --- | --- |")
+        rows = capture_load(args.code.resolve(), args.captures, gap_s=args.gap)
+        print("| phase | load avg | captures ok / failed | latency p50 / max s | captures/s | frames/s acquired "
+              "| scanner CPU s | frames |")
+        print("| --- | --- | --- | --- | --- | --- | --- | --- |")
         for r in rows:
             print(f"| {r['phase']} | {r['load']:.1f} | {r['captures']} / {r['failed']} | {r['p50_s']:.2f} / "
-                  f"{r['max_s']:.2f} | {r['captures_per_s']:.2f} | {r['frames_per_s']:.1f} |")
+                  f"{r['max_s']:.2f} | {r['captures_per_s']:.2f} | {r['frames_per_s']:.1f} | "
+                  f"{r['scanner_cpu_s']:.1f} | {r['frames']} |")
         return 0
     rows = []
     for n in args.sizes:

@@ -1,7 +1,8 @@
 """Cloud processing, pure (Open3D/numpy, no Zenoh): extrinsic → RoI crop → outlier removal → voxel budget → normals.
 
 Each step is switched by ``[scanner]`` (``apply_extrinsic``, ``crop``, ``outlier_neighbors = 0``,
-``voxel_m = 0`` / ``max_points = 0``, ``normals_radius_m = 0`` turn a step off). Also here: fusing n raw
+``voxel_m = 0`` / ``max_points = 0``, ``normals_radius_m = 0`` turn a step off). ``process_cloud`` is
+what a measurement gets; ``view_cloud`` the live view, at a view's spacing. Also here: fusing n raw
 frames of a fixed scanner into one (per-pixel median or mean on a depth grid), for captures.
 """
 
@@ -93,13 +94,8 @@ def estimate_normals(points_m: np.ndarray, radius_m: float, viewpoint_m) -> np.n
     return np.asarray(c.normals, dtype=np.float64)
 
 
-def process_cloud(points_scanner_m: np.ndarray, cfg: ScannerConfig, *, seed: int = 0,
-                  max_points: int | None = None) -> Processed:
-    """Run the configured steps, in order, on one raw scanner-frame cloud.
-
-    ``max_points`` (None: ``cfg.max_points``) is the point budget of this cloud: a live view may ask for
-    fewer points than a capture; the voxel grows until the budget holds.
-    """
+def _in_roi(points_scanner_m: np.ndarray, cfg: ScannerConfig) -> tuple[np.ndarray, dict[str, int], str, np.ndarray]:
+    """The finite points, in the mannequin frame (if configured) and cropped: (points, counts, frame id, viewpoint)."""
     pts = np.asarray(points_scanner_m, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise ValueError(f"a cloud must have shape (N, 3), got {pts.shape}")
@@ -115,15 +111,47 @@ def process_cloud(points_scanner_m: np.ndarray, cfg: ScannerConfig, *, seed: int
     if cfg.crop:
         pts = pts[crop_mask(pts, cfg.crop_min_m, cfg.crop_max_m, cfg.crop_polygon_m or None)]
         counts["cropped"] = len(pts)
+    return pts, counts, frame_id, viewpoint
+
+
+def _normals(pts: np.ndarray, cfg: ScannerConfig, viewpoint: np.ndarray) -> np.ndarray | None:
+    return estimate_normals(pts, cfg.normals_radius_m, viewpoint) if cfg.normals_radius_m > 0 and len(pts) >= 3 \
+        else None
+
+
+def process_cloud(points_scanner_m: np.ndarray, cfg: ScannerConfig, *, seed: int = 0,
+                  max_points: int | None = None) -> Processed:
+    """Run the configured steps, in order, on one raw scanner-frame cloud (what a measurement gets).
+
+    ``max_points`` (None: ``cfg.max_points``) is the point budget of this cloud; the voxel grows until
+    the budget holds. The outlier test sees every cropped point, before voxel averaging merges flying
+    pixels into surface points.
+    """
+    pts, counts, frame_id, viewpoint = _in_roi(points_scanner_m, cfg)
     pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
     counts["inliers"] = len(pts)
     budget = cfg.max_points if max_points is None else int(max_points)
     pts, voxel = downsample_to_budget(pts, cfg.voxel_m, budget, seed)
     counts["downsampled"] = len(pts)
-    normals = None
-    if cfg.normals_radius_m > 0 and len(pts) >= 3:
-        normals = estimate_normals(pts, cfg.normals_radius_m, viewpoint)
-    return Processed(pts, normals, frame_id, counts, voxel)
+    return Processed(pts, _normals(pts, cfg, viewpoint), frame_id, counts, voxel)
+
+
+def view_cloud(points_scanner_m: np.ndarray, cfg: ScannerConfig, *, voxel_m: float, max_points: int,
+               seed: int = 0) -> Processed:
+    """The live view of one raw frame: voxels of ``voxel_m`` (at least ``cfg.voxel_m``) first, then the
+    outlier test and the normals on the view's points, at most ``max_points``.
+
+    A view is drawn, not measured, so it is cut to a view's spacing before the two neighbour searches
+    that cost most of process_cloud's time (docs/BENCHMARKS.md, "scanner3"). Averaged voxels
+    leave flying pixels on their own; the test still drops most of them (a few per frame stay where
+    process_cloud keeps none).
+    """
+    pts, counts, frame_id, viewpoint = _in_roi(points_scanner_m, cfg)
+    pts, voxel = downsample_to_budget(pts, max(float(voxel_m), cfg.voxel_m), int(max_points), seed)
+    counts["downsampled"] = len(pts)
+    pts = pts[remove_statistical_outliers(pts, cfg.outlier_neighbors, cfg.outlier_std_ratio)]
+    counts["inliers"] = len(pts)
+    return Processed(pts, _normals(pts, cfg, viewpoint), frame_id, counts, voxel)
 
 
 # ----------------------------------------------------------------------------------------------------

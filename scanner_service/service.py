@@ -28,7 +28,7 @@ from shared.errors import PayloadError
 from shared.keys import Keys
 from shared.session import ServiceSession
 
-from .processing import fuse_frames, process_cloud
+from .processing import fuse_frames, process_cloud, view_cloud
 from .sources import RawFrame, SourceError, SourceFinished, make_source
 
 SERVICE = "scanner"
@@ -43,6 +43,9 @@ MAX_AHEAD_S = 5.0  # a capture "after" a moment further ahead of our clock than 
 FUSE_CELL_M = 0.0015  # depth-grid cell for fusing n frames: about one pixel of a scanner at ~1 m
 # point budget of the live cloud (a view); captures, which a job measures, keep [scanner] max_points
 LIVE_MAX_POINTS = 20_000
+# the live cloud's voxel (at least [scanner] voxel_m): the torso at the ~4 mm spacing a recording keeps
+# (deploy/foxglove_export.py), ~7k points of the sim rig's frame
+LIVE_VOXEL_M = 0.004
 
 
 class LatestSlot:
@@ -281,6 +284,7 @@ class ScannerService:
     # processing and publishing
 
     def _process_loop(self) -> None:
+        encoder = msg.BufferedEncoder()  # this thread's: the put copies the payload before the next frame
         while not self.stop.is_set():
             item = self._slot.take(0.2)
             if item is None:
@@ -292,8 +296,9 @@ class ScannerService:
                 continue
             t0 = time.perf_counter()
             try:
-                processed = process_cloud(frame.points, self.cfg, seed=seq, max_points=live_budget(self.cfg.max_points))
-                payload = msg.encode(cloud_frame(processed, seq=seq, stamp_ns=frame.stamp_ns, source=self.cfg.source))
+                processed = view_cloud(frame.points, self.cfg, voxel_m=LIVE_VOXEL_M,
+                                       max_points=live_budget(self.cfg.max_points), seed=seq)
+                payload = encoder.encode(cloud_frame(processed, seq=seq, stamp_ns=frame.stamp_ns, source=self.cfg.source))
             except Exception as exc:  # one bad frame is reported and skipped
                 self._error("process_failed", f"frame {seq} ({frame.label}): {type(exc).__name__}: {exc}", "warning",
                             "warning")

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from scanner_service.processing import (crop_mask, downsample_to_budget, estimate_normals, fuse_frames,
-                                        process_cloud, remove_statistical_outliers)
+                                        process_cloud, remove_statistical_outliers, view_cloud)
 from shared.config import ScannerConfig
 from shared.transforms import transform_points
 from simulation.virtual_scanner import VirtualScanner
@@ -99,6 +99,25 @@ def test_a_smaller_budget_for_one_cloud():
     full, small = process_cloud(pts, cfg), process_cloud(pts, cfg, max_points=5_000)
     assert 15_000 < len(full.points) <= 20_000 and 3_000 < len(small.points) <= 5_000
     assert small.voxel_m > full.voxel_m and len(small.normals) == len(small.points)
+
+
+def test_the_live_view_is_a_coarser_cloud_of_the_same_surface():
+    cfg = msgspec.structs.replace(ScannerConfig(), virtual=noise_free(depth_noise_mm=0.2, outliers=0.001).virtual)
+    raw = VirtualScanner(cfg).scan(*plane_mesh(0.0))
+    full = process_cloud(raw, cfg)
+    view = view_cloud(raw, cfg, voxel_m=0.004, max_points=20_000)
+    assert view.frame_id == "mannequin" and view.voxel_m == 0.004
+    assert 0.2 * len(full.points) < len(view.points) < 0.35 * len(full.points)  # 4 mm voxels against 2 mm ones
+    lo, hi = np.array(cfg.crop_min_m), np.array(cfg.crop_max_m)
+    assert ((view.points >= lo) & (view.points <= hi)).all()
+    # flying pixels (10-120 mm off the plane; 61 in the crop): only a few of the nearest stay in the view
+    off = np.abs(view.points[:, 2])
+    assert (off > 0.002).sum() <= 10 and off.max() < 0.02
+    assert np.abs(full.points[:, 2]).max() < 0.002  # a measurement keeps none
+    assert np.median(view.normals[:, 2]) > 0.999 and len(view.normals) == len(view.points)
+    # never finer than the rig's voxel, and the budget still holds
+    assert view_cloud(raw, cfg, voxel_m=0.0, max_points=20_000).voxel_m >= cfg.voxel_m
+    assert len(view_cloud(raw, cfg, voxel_m=0.004, max_points=2_000).points) <= 2_000
 
 
 def test_process_rejects_a_cloud_of_the_wrong_shape():

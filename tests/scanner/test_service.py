@@ -12,7 +12,8 @@ import pytest
 import zenoh
 
 from scanner_service import client
-from scanner_service.processing import process_cloud
+from scanner_service.processing import view_cloud
+from scanner_service.service import LIVE_VOXEL_M, live_budget
 from shared import messages as msg
 from shared.config import ZenohConfig, load_rig
 from shared.geometry import bodies_dir, load_mesh, load_point_cloud, save_point_cloud
@@ -95,11 +96,18 @@ def start(args, name, tmp_path, ready):
     return p
 
 
+def live_zmean(points_scanner_m, rig) -> float:
+    """Mean z of a raw frame as the service's live cloud shows it (the same processing)."""
+    cfg = rig.scanner
+    return float(view_cloud(points_scanner_m, cfg, voxel_m=LIVE_VOXEL_M, max_points=live_budget(cfg.max_points))
+                 .points[:, 2].mean())
+
+
 def expected_zmean(rig_path) -> float:
     """Mean z of the core as the scanner service should publish it (same scanner, same processing)."""
     rig = load_rig(rig_path)
     mesh = load_mesh(bodies_dir() / "mannequin_base_roi.ply")
-    return float(process_cloud(VirtualScanner(rig.scanner).scan_mesh(mesh), rig.scanner).points[:, 2].mean())
+    return live_zmean(VirtualScanner(rig.scanner).scan_mesh(mesh), rig)
 
 
 def test_virtual_source_end_to_end(router, session, tmp_path):
@@ -233,8 +241,7 @@ def test_replay_source_end_to_end_skips_a_corrupt_file(router, session, tmp_path
         assert all(f["source"] == "replay" and f["frame_id"] == "mannequin" and f["normals"] for f in frames)
         # the three good files come round in order (seq counts acquired frames): recognise each frame's
         # file by its mean depth, 5 mm apart, as processed here from the same file
-        expected = np.array([process_cloud(load_point_cloud(scans / f"scan_{i}.ply")[0], rig.scanner)
-                             .points[:, 2].mean() for i in range(3)])
+        expected = np.array([live_zmean(load_point_cloud(scans / f"scan_{i}.ply")[0], rig) for i in range(3)])
         for f in frames:
             err = np.abs(expected - f["zmean"])
             assert err.min() < 0.001 and int(err.argmin()) == (f["seq"] - 1) % 3, (f, expected)
