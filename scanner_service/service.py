@@ -33,9 +33,12 @@ from .sources import RawFrame, SourceError, SourceFinished, make_source
 
 SERVICE = "scanner"
 HISTORY_FRAMES = 96  # raw frames kept for captures (>= the largest n_frames, 64)
-# the virtual source keeps rendering this long after the last capture asked (a job's next capture is due
-# within seconds); after that an idle stack renders nothing until a capture or a live subscriber comes
-WANTED_HOLD_S = 10.0
+# the virtual source keeps rendering this long after the last capture's wait ended, for the back-to-back
+# captures of a job's settle check (the next one asked within ~1 s); a capture needs frames after its own
+# moment, so rendering longer only costs CPU (2.5 s of 3 s between a job's captures: half the scanner's
+# CPU, no change in capture latency, BENCHMARKS.md "scanner3"); then nothing is rendered until a capture
+# or a live subscriber comes
+WANTED_HOLD_S = 1.0
 MAX_CAPTURES = 8  # captures waiting at once; more are rejected as busy
 RESERVED_CAPTURES = 2  # of those, kept for the optimizer (requester "optimizer"): others cannot block a job
 RESERVED_FOR = "optimizer"

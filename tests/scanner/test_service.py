@@ -24,6 +24,7 @@ from tests.scanner.helpers import write_rig
 from tests.support import PYTHON, Proc, mannequin, wait_until
 
 RIG = "scantest"
+JOB_GAP_S = 5.0  # between two captures of a job an actuation settles for seconds
 RATE_HZ = 5.0
 LINE = re.compile(r"frame seq=(\d+) stamp=(\d+) n=(\d+) normals=(\w+) frame_id=(\w+) source=(\w+) "
                   r"zmean=(\S+) age_ms=(\S+) mono=(\S+)")
@@ -210,6 +211,16 @@ def test_capture_after_time_fusion_timeout_and_bad_requests(router, session, tmp
         st = client.status(session, keys).info
         assert st["captures_ok"] == 3 and st["captures_failed"] == 5
         assert client.capture(session, keys, timeout_s=10).ok  # still serving
+
+        # nobody watches the live cloud: once the capture is served the source stops rendering, well before
+        # a job's next capture (the actuation settles in between)
+        idle = client.status(session, keys).info["idle_ticks"]
+        wait_until(lambda: client.status(session, keys).info["idle_ticks"] > idle + 2, JOB_GAP_S,
+                   "the virtual source idle after the capture")
+        frames = client.status(session, keys).info["frames"]
+        idle = client.status(session, keys).info["idle_ticks"]
+        wait_until(lambda: client.status(session, keys).info["idle_ticks"] > idle + 2, JOB_GAP_S, "more idle ticks")
+        assert client.status(session, keys).info["frames"] == frames  # idle: nothing rendered
     finally:
         for p in reversed(procs):
             p.stop()
