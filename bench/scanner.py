@@ -288,15 +288,16 @@ def sphere_accuracy(frames: int = 3, radius_m: float = 0.1) -> list[dict]:
     sphere = o3d.geometry.TriangleMesh.create_sphere(radius_m, resolution=SPHERE_RESOLUTION).translate(centre)
     v, t = np.asarray(sphere.vertices), np.asarray(sphere.triangles)
     scanner = VirtualScanner(cfg)
-    runs = {"process_cloud, raw frame": [], "process_cloud, 3-frame median capture": [],
-            f"view_cloud, raw frame ({LIVE_VOXEL_M * 1e3:g} mm)": []}
+    view = f"view_cloud, raw frame ({LIVE_VOXEL_M * 1e3:g} mm voxels: the live view)"
+    before = f"process_cloud, raw frame, budget {LIVE_MAX_POINTS:,} (the live view before)"
+    runs = {"process_cloud, raw frame": [], "process_cloud, 3-frame median capture": [], before: [], view: []}
     for f in range(frames):
         raw = scanner.scan(v, t, frame=f)
         fused = fuse_frames([raw] + [scanner.scan(v, t, frame=frames + 2 * f + k) for k in range(2)], FUSE_CELL_M)
         runs["process_cloud, raw frame"].append(process_cloud(raw, cfg, seed=f))
         runs["process_cloud, 3-frame median capture"].append(process_cloud(fused, cfg, seed=f))
-        runs[f"view_cloud, raw frame ({LIVE_VOXEL_M * 1e3:g} mm)"].append(
-            view_cloud(raw, cfg, voxel_m=LIVE_VOXEL_M, max_points=LIVE_MAX_POINTS, seed=f))
+        runs[before].append(process_cloud(raw, cfg, seed=f, max_points=LIVE_MAX_POINTS))
+        runs[view].append(view_cloud(raw, cfg, voxel_m=LIVE_VOXEL_M, max_points=LIVE_MAX_POINTS, seed=f))
     out = []
     for name, clouds in runs.items():
         p = np.vstack([c.points for c in clouds])
