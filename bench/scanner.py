@@ -232,6 +232,8 @@ def stage_times(reps: int = 5) -> dict[str, tuple[float, float]]:
         add("fuse 3 frames (a capture)", c.lap())
         process_cloud(fused, cfg, seed=i)
         add("process_cloud of the fused cloud (a capture)", c.lap())
+        process_cloud(fused, plant_cfg, seed=i)
+        add("process_cloud of the fused cloud without normals (a capture asked without)", c.lap())
         o3d.geometry.PointCloud(o3d.utility.Vector3dVector(raw)).voxel_down_sample(cfg.voxel_m)
         add("baseline: voxel downsampling of the raw frame", c.lap())
         process_cloud(raw, cfg, seed=i)

@@ -19,8 +19,10 @@ ROUTE_RETRY_S = 0.1  # pause before asking again when the query found no queryab
 
 
 def capture(session: zenoh.Session, keys: Keys, after_ns: int | None = None, *, n_frames: int = 1,
-            timeout_s: float = 10.0, fuse: str = "median", requester: str = "") -> msg.CaptureReply:
-    """A frame captured after ``after_ns`` (default: now), fused from ``n_frames``.
+            timeout_s: float = 10.0, fuse: str = "median", requester: str = "",
+            normals: bool = True) -> msg.CaptureReply:
+    """A frame captured after ``after_ns`` (default: now), fused from ``n_frames``, with normals unless
+    ``normals`` is False.
 
     Asked with congestion control BLOCK, so the (large) reply is not dropped under load. Raises
     MannequinError for a request the scanner would refuse (checked here, before anything is sent) and
@@ -32,7 +34,8 @@ def capture(session: zenoh.Session, keys: Keys, after_ns: int | None = None, *, 
     if not 1 <= n_frames <= 64:
         raise MannequinError(f"capture of {n_frames} frames is outside 1..64")
     request = msg.CaptureRequest(after_ns=time.time_ns() if after_ns is None else int(after_ns),
-                                 n_frames=n_frames, timeout_s=timeout_s, fuse=fuse, requester=requester)
+                                 n_frames=n_frames, timeout_s=timeout_s, fuse=fuse, requester=requester,
+                                 normals=normals)
     return _ask(session, keys, keys.scanner_capture, msg.encode(request), msg.CaptureReply,
                 timeout_s + REPLY_MARGIN_S)
 

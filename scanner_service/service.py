@@ -425,7 +425,8 @@ class ScannerService:
             raw = fuse_frames([f.points for _, f in got], FUSE_CELL_M, request.fuse) if len(got) > 1 \
                 else got[0][1].points
             seq, last = got[-1]
-            processed = process_cloud(raw, self.cfg, seed=seq)
+            cfg = self.cfg if request.normals else msgspec.structs.replace(self.cfg, normals_radius_m=0.0)
+            processed = process_cloud(raw, cfg, seed=seq)
             frame = cloud_frame(processed, seq=seq, stamp_ns=last.stamp_ns, source=self.cfg.source,
                                 fused_from=len(got))
             self._count_capture(True)

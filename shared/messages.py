@@ -326,7 +326,8 @@ class CaptureRequest(Message):
     """``scanner/capture`` query: a frame captured after ``after_ns``, optionally fused from n frames.
 
     ``requester`` names the asking service: the scanner keeps capture slots for the optimizer, so that
-    other clients' waiting captures cannot block a job.
+    other clients' waiting captures cannot block a job. ``normals`` False: the frame comes without
+    normals, for a client that does not read them (they are about half of a capture's processing).
     """
 
     after_ns: StampNs
@@ -334,6 +335,7 @@ class CaptureRequest(Message):
     timeout_s: Annotated[float, msgspec.Meta(gt=0.0, le=CAPTURE_TIMEOUT_MAX_S)] = 10.0
     fuse: Literal["median", "mean"] = "median"
     requester: Name = ""
+    normals: bool = True
 
 
 class CaptureReply(Message):

@@ -193,6 +193,10 @@ def test_capture_after_time_fusion_timeout_and_bad_requests(router, session, tmp
         assert r.frame.fused_from == 3 and r.frame.stamp_ns > shifted_ns and r.frame.frame_id == "mannequin"
         assert r.frame.normals is not None and r.frame.normals.shape == r.frame.points.shape
         assert depth_change_m(first.frame.points_np(), r.frame.points_np()) == pytest.approx(0.010, abs=0.0005)
+        # a client that does not read normals can go without them
+        bare = client.capture(session, keys, shifted_ns, n_frames=3, timeout_s=10, normals=False)
+        assert bare.ok and bare.frame.normals is None and bare.frame.fused_from == 3, bare.reason
+        assert depth_change_m(first.frame.points_np(), bare.frame.points_np()) == pytest.approx(0.010, abs=0.0005)
 
         # nothing after the requested time within the timeout: a clear refusal, quickly
         t0 = time.monotonic()
@@ -209,7 +213,7 @@ def test_capture_after_time_fusion_timeout_and_bad_requests(router, session, tmp
             reply = msg.decode(replies[0].ok.payload.to_bytes(), msg.CaptureReply)
             assert not reply.ok and field in reply.reason, reply.reason
         st = client.status(session, keys).info
-        assert st["captures_ok"] == 3 and st["captures_failed"] == 5
+        assert st["captures_ok"] == 4 and st["captures_failed"] == 5
         assert client.capture(session, keys, timeout_s=10).ok  # still serving
 
         # nobody watches the live cloud: once the capture is served the source stops rendering, well before
