@@ -28,14 +28,17 @@ from shared.errors import PayloadError
 from shared.keys import Keys
 from shared.session import ServiceSession
 
-from .processing import fuse_frames, process_cloud
+from .processing import fuse_frames, process_cloud, view_cloud
 from .sources import RawFrame, SourceError, SourceFinished, make_source
 
 SERVICE = "scanner"
 HISTORY_FRAMES = 96  # raw frames kept for captures (>= the largest n_frames, 64)
-# the virtual source keeps rendering this long after the last capture asked (a job's next capture is due
-# within seconds); after that an idle stack renders nothing until a capture or a live subscriber comes
-WANTED_HOLD_S = 10.0
+# the virtual source keeps rendering this long after the last capture's wait ended, for the back-to-back
+# captures of a job's settle check (the next one asked within ~1 s); a capture needs frames after its own
+# moment, so rendering longer only costs CPU (2.5 s of 3 s between a job's captures: half the scanner's
+# CPU, no change in capture latency, BENCHMARKS.md "scanner3"); then nothing is rendered until a capture
+# or a live subscriber comes
+WANTED_HOLD_S = 1.0
 MAX_CAPTURES = 8  # captures waiting at once; more are rejected as busy
 RESERVED_CAPTURES = 2  # of those, kept for the optimizer (requester "optimizer"): others cannot block a job
 RESERVED_FOR = "optimizer"
@@ -43,6 +46,9 @@ MAX_AHEAD_S = 5.0  # a capture "after" a moment further ahead of our clock than 
 FUSE_CELL_M = 0.0015  # depth-grid cell for fusing n frames: about one pixel of a scanner at ~1 m
 # point budget of the live cloud (a view); captures, which a job measures, keep [scanner] max_points
 LIVE_MAX_POINTS = 20_000
+# the live cloud's voxel (at least [scanner] voxel_m): the torso at the ~4 mm spacing a recording keeps
+# (deploy/foxglove_export.py), ~7k points of the sim rig's frame
+LIVE_VOXEL_M = 0.004
 
 
 class LatestSlot:
@@ -281,6 +287,7 @@ class ScannerService:
     # processing and publishing
 
     def _process_loop(self) -> None:
+        encoder = msg.BufferedEncoder()  # this thread's: the put copies the payload before the next frame
         while not self.stop.is_set():
             item = self._slot.take(0.2)
             if item is None:
@@ -292,8 +299,9 @@ class ScannerService:
                 continue
             t0 = time.perf_counter()
             try:
-                processed = process_cloud(frame.points, self.cfg, seed=seq, max_points=live_budget(self.cfg.max_points))
-                payload = msg.encode(cloud_frame(processed, seq=seq, stamp_ns=frame.stamp_ns, source=self.cfg.source))
+                processed = view_cloud(frame.points, self.cfg, voxel_m=LIVE_VOXEL_M,
+                                       max_points=live_budget(self.cfg.max_points), seed=seq)
+                payload = encoder.encode(cloud_frame(processed, seq=seq, stamp_ns=frame.stamp_ns, source=self.cfg.source))
             except Exception as exc:  # one bad frame is reported and skipped
                 self._error("process_failed", f"frame {seq} ({frame.label}): {type(exc).__name__}: {exc}", "warning",
                             "warning")
@@ -417,7 +425,8 @@ class ScannerService:
             raw = fuse_frames([f.points for _, f in got], FUSE_CELL_M, request.fuse) if len(got) > 1 \
                 else got[0][1].points
             seq, last = got[-1]
-            processed = process_cloud(raw, self.cfg, seed=seq)
+            cfg = self.cfg if request.normals else msgspec.structs.replace(self.cfg, normals_radius_m=0.0)
+            processed = process_cloud(raw, cfg, seed=seq)
             frame = cloud_frame(processed, seq=seq, stamp_ns=last.stamp_ns, source=self.cfg.source,
                                 fused_from=len(got))
             self._count_capture(True)

@@ -12,7 +12,8 @@ import pytest
 import zenoh
 
 from scanner_service import client
-from scanner_service.processing import process_cloud
+from scanner_service.processing import view_cloud
+from scanner_service.service import LIVE_VOXEL_M, live_budget
 from shared import messages as msg
 from shared.config import ZenohConfig, load_rig
 from shared.geometry import bodies_dir, load_mesh, load_point_cloud, save_point_cloud
@@ -23,6 +24,7 @@ from tests.scanner.helpers import write_rig
 from tests.support import PYTHON, Proc, mannequin, wait_until
 
 RIG = "scantest"
+JOB_GAP_S = 5.0  # between two captures of a job an actuation settles for seconds
 RATE_HZ = 5.0
 LINE = re.compile(r"frame seq=(\d+) stamp=(\d+) n=(\d+) normals=(\w+) frame_id=(\w+) source=(\w+) "
                   r"zmean=(\S+) age_ms=(\S+) mono=(\S+)")
@@ -95,11 +97,18 @@ def start(args, name, tmp_path, ready):
     return p
 
 
+def live_zmean(points_scanner_m, rig) -> float:
+    """Mean z of a raw frame as the service's live cloud shows it (the same processing)."""
+    cfg = rig.scanner
+    return float(view_cloud(points_scanner_m, cfg, voxel_m=LIVE_VOXEL_M, max_points=live_budget(cfg.max_points))
+                 .points[:, 2].mean())
+
+
 def expected_zmean(rig_path) -> float:
     """Mean z of the core as the scanner service should publish it (same scanner, same processing)."""
     rig = load_rig(rig_path)
     mesh = load_mesh(bodies_dir() / "mannequin_base_roi.ply")
-    return float(process_cloud(VirtualScanner(rig.scanner).scan_mesh(mesh), rig.scanner).points[:, 2].mean())
+    return live_zmean(VirtualScanner(rig.scanner).scan_mesh(mesh), rig)
 
 
 def test_virtual_source_end_to_end(router, session, tmp_path):
@@ -184,6 +193,10 @@ def test_capture_after_time_fusion_timeout_and_bad_requests(router, session, tmp
         assert r.frame.fused_from == 3 and r.frame.stamp_ns > shifted_ns and r.frame.frame_id == "mannequin"
         assert r.frame.normals is not None and r.frame.normals.shape == r.frame.points.shape
         assert depth_change_m(first.frame.points_np(), r.frame.points_np()) == pytest.approx(0.010, abs=0.0005)
+        # a client that does not read normals can go without them
+        bare = client.capture(session, keys, shifted_ns, n_frames=3, timeout_s=10, normals=False)
+        assert bare.ok and bare.frame.normals is None and bare.frame.fused_from == 3, bare.reason
+        assert depth_change_m(first.frame.points_np(), bare.frame.points_np()) == pytest.approx(0.010, abs=0.0005)
 
         # nothing after the requested time within the timeout: a clear refusal, quickly
         t0 = time.monotonic()
@@ -200,8 +213,18 @@ def test_capture_after_time_fusion_timeout_and_bad_requests(router, session, tmp
             reply = msg.decode(replies[0].ok.payload.to_bytes(), msg.CaptureReply)
             assert not reply.ok and field in reply.reason, reply.reason
         st = client.status(session, keys).info
-        assert st["captures_ok"] == 3 and st["captures_failed"] == 5
+        assert st["captures_ok"] == 4 and st["captures_failed"] == 5
         assert client.capture(session, keys, timeout_s=10).ok  # still serving
+
+        # nobody watches the live cloud: once the capture is served the source stops rendering, well before
+        # a job's next capture (the actuation settles in between)
+        idle = client.status(session, keys).info["idle_ticks"]
+        wait_until(lambda: client.status(session, keys).info["idle_ticks"] > idle + 2, JOB_GAP_S,
+                   "the virtual source idle after the capture")
+        frames = client.status(session, keys).info["frames"]
+        idle = client.status(session, keys).info["idle_ticks"]
+        wait_until(lambda: client.status(session, keys).info["idle_ticks"] > idle + 2, JOB_GAP_S, "more idle ticks")
+        assert client.status(session, keys).info["frames"] == frames  # idle: nothing rendered
     finally:
         for p in reversed(procs):
             p.stop()
@@ -233,8 +256,7 @@ def test_replay_source_end_to_end_skips_a_corrupt_file(router, session, tmp_path
         assert all(f["source"] == "replay" and f["frame_id"] == "mannequin" and f["normals"] for f in frames)
         # the three good files come round in order (seq counts acquired frames): recognise each frame's
         # file by its mean depth, 5 mm apart, as processed here from the same file
-        expected = np.array([process_cloud(load_point_cloud(scans / f"scan_{i}.ply")[0], rig.scanner)
-                             .points[:, 2].mean() for i in range(3)])
+        expected = np.array([live_zmean(load_point_cloud(scans / f"scan_{i}.ply")[0], rig) for i in range(3)])
         for f in frames:
             err = np.abs(expected - f["zmean"])
             assert err.min() < 0.001 and int(err.argmin()) == (f["seq"] - 1) % 3, (f, expected)
