@@ -142,7 +142,8 @@ def zero_pressure_error(session, keys: Keys, rig, target, pose_mode: str) -> tup
     from optimizer_service.solvers import observe
 
     setup = build_solve(rig, target, "lm", {}, None, 1, pose_mode)
-    req = msg.CaptureRequest(after_ns=time.time_ns(), n_frames=rig.jobs.capture_frames, timeout_s=20.0)
+    req = msg.CaptureRequest(after_ns=time.time_ns(), n_frames=rig.jobs.capture_frames, timeout_s=20.0,
+                             normals=False)  # the sampler's normals are its B-spline's
     frame = None
     for r in session.get(keys.scanner_capture, payload=msg.encode(req), timeout=25.0,
                          congestion_control=zenoh.CongestionControl.BLOCK):

@@ -370,8 +370,9 @@ class ServicePlant(Plant):
     def capture(self, after_ns: int, n_frames: int | None = None) -> msg.CloudFrame:
         """A (fused) frame captured after ``after_ns``; pauses while the scanner is absent."""
         n = n_frames or self.cfg.capture_frames
+        # no normals: the sampler takes them from its B-spline fit, and they are half the scanner's work
         req = msg.CaptureRequest(after_ns=after_ns, n_frames=n, timeout_s=self.cfg.capture_timeout_s,
-                                 requester="optimizer")
+                                 requester="optimizer", normals=False)
         paused_since = None
         while True:
             if self.should_stop():
@@ -399,7 +400,7 @@ class ServicePlant(Plant):
             missing = services_missing(self.session, self.keys, ("scanner",), timeout_s=0.5)
             self.on_wait(f"waiting for the scanner ({'absent' if missing else why})")
             req = msg.CaptureRequest(after_ns=max(after_ns, now_ns() - 1), n_frames=n,
-                                     timeout_s=self.cfg.capture_timeout_s, requester="optimizer")
+                                     timeout_s=self.cfg.capture_timeout_s, requester="optimizer", normals=False)
             if missing:
                 time.sleep(0.5)  # the scanner is absent: poll its presence at a modest rate
 
