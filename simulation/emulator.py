@@ -383,6 +383,16 @@ class Emulator:
         with self._lock:
             return self.firmware.true_pressures_kpa()
 
+    def take_true_extremes_kpa(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lowest, highest) true pressure of every chamber at any physics step since the last call (or the
+        start), and a new record from now: recorded in the emulator's own steps, so a step response's peak
+        does not depend on when a reader's thread ran."""
+        with self._lock:
+            plant = self.firmware.plant
+            out = plant.extremes_kpa()
+            plant.reset_extremes()
+            return out
+
     def duty(self) -> np.ndarray:
         """The duty the firmware is applying now."""
         with self._lock:

@@ -55,6 +55,7 @@ class Pneumatics:
         self._v_ref = self._rigid_volume(self.position) + params.chamber_ml
         self.gas = ATM_KPA * self._v_ref  # at atmosphere
         self._pressure = np.zeros(k)
+        self.reset_extremes()
 
     def _rigid_volume(self, position: np.ndarray) -> np.ndarray:
         p = self.params
@@ -74,6 +75,21 @@ class Pneumatics:
     def pressure_kpa(self) -> np.ndarray:
         """True gauge pressure of every chamber (a copy)."""
         return self._pressure.copy()
+
+    def _update_pressure(self) -> None:
+        self._pressure = self._solve_pressure()
+        np.minimum(self._low, self._pressure, out=self._low)
+        np.maximum(self._high, self._pressure, out=self._high)
+
+    def reset_extremes(self) -> None:
+        """Start a new record of the lowest and highest true pressure (see :meth:`extremes_kpa`)."""
+        self._low = self._pressure.copy()
+        self._high = self._pressure.copy()
+
+    def extremes_kpa(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lowest, highest) true gauge pressure of every chamber at any physics step since the last
+        :meth:`reset_extremes` (copies): a step response's true peak, not a sample of it."""
+        return self._low.copy(), self._high.copy()
 
     def volume_ml(self) -> np.ndarray:
         p = self.params
@@ -95,7 +111,7 @@ class Pneumatics:
         self.speed[(hit_low & (self.speed < 0)) | (hit_high & (self.speed > 0))] = 0.0
         self.position = np.clip(self.position, 0.0, 1.0)
         self.gas -= self._pressure * self._v_ref / p.leak_tau_s * dt_s
-        self._pressure = self._solve_pressure()
+        self._update_pressure()
 
     def set_pressure(self, channel: int, pressure_kpa: float) -> None:
         """Force one chamber to a pressure by adding or removing gas (fault injection: a squeeze)."""
@@ -103,4 +119,4 @@ class Pneumatics:
         vr = self._rigid_volume(self.position[channel]) + p.chamber_ml
         v = vr + p.compliance_ml_per_kpa * max(pressure_kpa, 0.0)
         self.gas[channel] = (pressure_kpa + ATM_KPA) * v
-        self._pressure = self._solve_pressure()
+        self._update_pressure()

@@ -31,13 +31,16 @@ def _record_truth(emu, until, what, timeout_s):
     return samples
 
 
-def _step_metrics(samples, t0, sp):
+def _step_metrics(samples, t0, sp, start, extremes):
+    """Overshoot (% of the step) from the emulator's record of the true pressure at every physics step;
+    settling time (to within max(0.3 kPa, 2 %)) from the sampled truth."""
     t = np.array([s for s, _ in samples]) - t0
     y = np.array([x for _, x in samples])
     keep = t >= 0
     t, y = t[keep], y[keep]
-    step = sp - y[0]
-    beyond = np.max(np.sign(step) * (y - sp), axis=0)  # past the setpoint, in the step's direction
+    step = sp - start
+    low, high = extremes
+    beyond = np.where(step >= 0, high - sp, sp - low)  # past the setpoint, in the step's direction
     overshoot = np.maximum(beyond, 0) / np.maximum(np.abs(step), 1e-9) * 100
     band = np.maximum(0.3, 0.02 * sp)
     settle = []
@@ -48,6 +51,8 @@ def _step_metrics(samples, t0, sp):
 
 
 def _step(emu, bridge, rec, sp, timeout_s):
+    start = emu.true_pressures_kpa()
+    emu.take_true_extremes_kpa()  # the record of the true extremes starts here
     ok, why, _ = bridge.request_setpoint(sp)
     assert ok, why
     t0 = emu.sim_time_s
@@ -56,7 +61,31 @@ def _step(emu, bridge, rec, sp, timeout_s):
     # keep sampling a little after "settled" so late overshoot would show
     t_end = emu.sim_time_s + 0.5
     samples += _record_truth(emu, lambda: emu.sim_time_s >= t_end, "half a second more", timeout_s)
-    return _step_metrics(samples, t0, np.asarray(sp, float))
+    return _step_metrics(samples, t0, np.asarray(sp, float), start, emu.take_true_extremes_kpa())
+
+
+def test_the_emulator_records_the_true_extremes_at_every_physics_step(rig_factory):
+    """The overshoot above is read from this record: the peak between two samples of a reader is in it."""
+    from simulation.emulator import Emulator
+
+    emu = Emulator(rig_factory())  # not started: the firmware is stepped here, sans-I/O
+    fw = emu.firmware
+    seen = [fw.true_pressures_kpa()]
+    fw.duty[:] = [1.0, 0.5, 0.0, -0.5]
+    for _ in range(150):  # 0.3 s up, then back down: the peak lies inside the run
+        fw.advance(fw.cfg.physics_dt_s)
+        seen.append(fw.true_pressures_kpa())
+    fw.duty[:] = -fw.duty
+    for _ in range(150):
+        fw.advance(fw.cfg.physics_dt_s)
+        seen.append(fw.true_pressures_kpa())
+    low, high = emu.take_true_extremes_kpa()
+    np.testing.assert_array_equal(high, np.max(seen, axis=0))
+    np.testing.assert_array_equal(low, np.min(seen, axis=0))
+    assert high[0] > fw.true_pressures_kpa()[0] + 1.0 and low[3] < -0.5  # a peak and a trough, not the ends
+    again = emu.take_true_extremes_kpa()  # a new record starts at the present pressure
+    np.testing.assert_array_equal(again[0], fw.true_pressures_kpa())
+    np.testing.assert_array_equal(again[1], fw.true_pressures_kpa())
 
 
 def test_step_response_of_every_chamber_at_real_time(rig_factory, stack):
