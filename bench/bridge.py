@@ -2,6 +2,7 @@
 
     .venv/bin/python bench/bridge.py [--seconds 4] [--soak-s 30] [--queries 200]
     .venv/bin/python bench/bridge.py --priority [--seconds 30] [--rate 100] [--busy-cores 2] [--planning]
+    .venv/bin/python bench/bridge.py --steps [--gains 0.5,0.03,0.01 0.5,0.1,0] [--runs 3] [--device openpneu]
 
 ``--priority`` measures only the control loop's tick lateness with every core kept busy (``--busy-cores``
 spinning processes, and with ``--planning`` a process doing the optimizer's model planning: ``mannequin
@@ -9,6 +10,11 @@ solve --solver model`` in a loop), before and after the priority change in the s
 the thread's normal scheduling, then at ``shared.priority.realtime``; the last row also runs the
 emulator (the stand-in for the microcontroller, which has a CPU of its own) at real time. It prints
 its table and does not append to docs/BENCHMARKS.md.
+
+``--steps`` runs the step sequences of tests/bridge/test_closed_loop.py (and one with 2-6 kPa steps down and
+the vents from 3-9 kPa) for each of ``--gains`` (kp,ki,kd), at real time and 30 Hz and at 3x and 100 Hz,
+``--runs`` times, and prints per gains and rate the largest overshoot (% of the step and kPa, from the
+emulator's record of the true pressure at every physics step) and settling time; it does not append either.
 
 The emulator runs as its own process (``mannequin emulator``) so it does not share the bridge's GIL.
 Baselines are taken in the same run: jitter without the load process, and a plain Zenoh get on an
@@ -35,6 +41,7 @@ sys.path.insert(0, str(ROOT))
 from firmware_bridge.bridge import Bridge  # noqa: E402
 from shared import messages as m, priority  # noqa: E402
 from shared.config import ZenohConfig, load_rig  # noqa: E402
+from shared.registry import DEVICES  # noqa: E402
 from shared.keys import Keys  # noqa: E402
 from shared.session import ServiceSession, make_zenoh_config  # noqa: E402
 from tests.support import Proc, free_tcp_port, mannequin, wait_until  # noqa: E402
@@ -227,6 +234,52 @@ def soak(tmp: Path, seconds: float, rate: float) -> dict:
         emu.stop()
 
 
+STEP_SEQUENCE = ([0.9, 0.6, 0.3, 1.0], [0.3, 0.9, 0.7, 0.5], [0.0, 0.0, 0.0, 0.0],  # the test's, then
+                 [0.3, 0.5, 0.7, 0.9], [0.9, 0.7, 0.5, 0.3], [0.0, 0.0, 0.0, 0.0])  # as fractions of the limits
+STEP_RATES = ((1.0, 30.0), (3.0, 100.0))  # (time scale, control rate in simulated Hz)
+
+
+def step_table(gains: list[str], runs: int, device: str) -> list[str]:
+    """Largest overshoot and settling of STEP_SEQUENCE per gains and rate, emulator and bridge in-process."""
+    from simulation.openpneu_emulator import make_emulator
+    from tests.bridge.conftest import Recorder, make_rig
+    from tests.bridge.test_closed_loop import _step
+
+    r = msgspec.structs.replace
+    lines = ["| kp, ki, kd | time scale, rate | steps | max overshoot % | max overshoot kPa | its step | "
+             "max settling s |", "| --- | --- | --- | --- | --- | --- | --- |"]
+    for g in gains:
+        kp, ki, kd = (float(x) for x in g.split(","))
+        for scale, rate in STEP_RATES:
+            worst, worst_kpa, settle, n = (0.0, ""), 0.0, 0.0, 0
+            for _ in range(runs):
+                with tempfile.TemporaryDirectory() as d:
+                    rig = make_rig(Path(d), rate_hz=rate / scale, time_scale=scale)
+                    rig = r(rig, serial=r(rig.serial, device=device),
+                            control=r(rig.control, pid=r(rig.control.pid, kp=kp, ki=ki, kd=kd)))
+                    emu = make_emulator(rig, realtime=True).start()
+                    b = Bridge(rig, on_state=(rec := Recorder()).state, on_event=rec.event).start()
+                    try:
+                        wait_until(lambda: b.supervisor.mode == "inactive", 20, "handshake")
+                        for frac in STEP_SEQUENCE:
+                            before = emu.true_pressures_kpa()
+                            sp = [float(x) for x in np.round(np.asarray(frac) * rig.max_kpa(), 3)]
+                            o, s = _step(emu, b, rec, sp, 60)
+                            size = np.abs(np.asarray(sp) - before)
+                            i = int(np.argmax(o))
+                            if o[i] > worst[0]:
+                                worst = (float(o[i]), f"{before[i]:.0f} → {sp[i]:g} kPa")
+                            worst_kpa = max(worst_kpa, float(np.max(o * size / 100)))
+                            settle, n = max(settle, float(np.max(s))), n + 1
+                    finally:
+                        b.stop()
+                        emu.stop()
+            lines.append(f"| {kp:g}, {ki:g}, {kd:g} | {scale:g}x, {rate:g} Hz | {n} | {worst[0]:.2f} | "
+                         f"{worst_kpa:.3f} | {worst[1]} | {settle:.2f} |")
+            print(lines[-1], flush=True)
+    return lines
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(prog="bench/bridge.py", description=__doc__)
     ap.add_argument("--seconds", type=float, default=4.0, help="per jitter run")
@@ -237,8 +290,18 @@ def main() -> int:
     ap.add_argument("--rate", type=float, default=100.0, help="control rate of --priority (Hz)")
     ap.add_argument("--busy-cores", type=int, default=os.cpu_count() or 2, help="spinning processes of --priority")
     ap.add_argument("--planning", action="store_true", help="--priority: add a process doing model planning")
+    ap.add_argument("--steps", action="store_true", help="only the step responses per --gains")
+    ap.add_argument("--gains", nargs="+", default=["0.5,0.03,0.01", "0.5,0.1,0"], help="--steps: kp,ki,kd each")
+    ap.add_argument("--runs", type=int, default=3, help="--steps: runs of the sequence per gains and rate")
+    ap.add_argument("--device", choices=DEVICES, default=DEVICES[0], help="--steps: the emulated board")
     args = ap.parse_args()
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")), "?")
+    if args.steps:
+        lines = step_table(args.gains, args.runs, args.device)
+        print(f"\nCommand: `{' '.join(['.venv/bin/python', 'bench/bridge.py'] + sys.argv[1:])}`; machine: nproc "
+              f"{os.cpu_count()}, {cpu}, Python {platform.python_version()}, load before {os.getloadavg()}\n")
+        print("\n".join(lines))
+        return 0
     if args.priority:
         with tempfile.TemporaryDirectory() as d:
             lines = priority_table(Path(d), args.rate, args.seconds, args.busy_cores, args.planning)

@@ -1,10 +1,14 @@
 """Bridge + emulator through a real pty, in one process: step response, tracking, limits and every fault path.
 
-Bounds for the default gains (kp 0.5, ki 0.1 duty/kPa): the emulator's syringe raises a chamber by about
-13 kPa/s at full duty, so 0 → 15 kPa takes ~1.2 s at saturation and the P loop then closes with a
-time constant near 0.15 s. Tuning runs gave <= 2.1 % overshoot and <= 2 s settling (to within
-max(0.3 kPa, 2 %)); the bounds below (5 %, 3 s in simulated time) leave room for scheduling jitter on
-shared cores, and still fail for the old gains (kp 0.08: 11-15 % overshoot, not settled in 5 s).
+Bounds for the sim rig's gains (kp 0.5, ki 0.03, kd 0.01 duty/kPa): the emulator's syringe raises a chamber
+by about 13 kPa/s at full duty, so 0 → 15 kPa takes ~1.2 s at saturation and the P loop then closes with
+a time constant near 0.15 s. A saturated step ends with about the same overshoot in kPa whatever its size
+(the integral charged on the way in, the motor's lag), so the 3 kPa steps of the tracking test are the
+tight ones: bench/bridge.py --steps gave <= 0.074 kPa (3.8 % of a 2 kPa step) and <= 1.1 s settling (to
+within max(0.3 kPa, 2 %)) at 30 Hz real time and 100 Hz at 3x; ki 0.1 without kd gave up to 0.20 kPa (7.7 %),
+and failed the 5 % bound below on the 3 kPa steps in about 1 run in 5. The overshoot is read from the emulator's
+record of the true pressure at every physics step. The bounds (5 %, 3 s in simulated time) still fail for
+the old gains of the lab example (kp 0.08: 11-15 % overshoot, not settled in 5 s).
 """
 
 from __future__ import annotations
