@@ -92,10 +92,11 @@ class SensorCalibration(Section):
 class PidGains(Section):
     """PID gains of one pressure loop (output is motor duty in [-1, 1])."""
 
-    # tuned on the emulator (tests/bridge/test_closed_loop.py): <= 3 % overshoot, settles in < 2.5 s
+    # the sim rig's, tuned on the emulator (bench/bridge.py --steps): at most 0.074 kPa (3.75 %) past the
+    # setpoint over 2-9 kPa steps and vents, settled within 1.2 s, at 30 Hz and at 100 Hz at 3x
     kp: Annotated[float, _m("proportional gain, duty per kPa", ge=0.0)] = 0.5
-    ki: Annotated[float, _m("integral gain, duty per kPa·s", ge=0.0)] = 0.1
-    kd: Annotated[float, _m("derivative gain on measurement, duty per kPa/s", ge=0.0)] = 0.0
+    ki: Annotated[float, _m("integral gain, duty per kPa·s", ge=0.0)] = 0.03
+    kd: Annotated[float, _m("derivative gain on measurement, duty per kPa/s", ge=0.0)] = 0.01
 
 
 class Chamber(Section):
