@@ -28,6 +28,19 @@ from shared.errors import MannequinError
 from shared.units import MM_PER_M
 
 
+# The solvers' dense algebra is small (≤ 2000 rows × ≤ 10 columns: a bounded step, a pose fit): OpenBLAS's
+# worker threads cost far more CPU there than they save (a 1950 × 10 bounded step: 23 ms of CPU with the
+# default threads on the loaded 2-core machine, 0.5 ms with one; docs/BENCHMARKS.md, solver3).
+BLAS_THREADS = 1
+
+
+def limit_blas_threads() -> None:
+    """Run this process's BLAS on BLAS_THREADS threads (the optimizer's processes: its service, ``solve``)."""
+    from threadpoolctl import threadpool_limits
+
+    threadpool_limits(limits=BLAS_THREADS, user_api="blas")
+
+
 # ---- pose as least-squares unknowns -------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -146,6 +159,9 @@ class ModelObjective:
     every model solve: planning ends at once on a stop.
     """
 
+    # Halvings of a step on a Jacobian by differences before the plan gives up.
+    BACKTRACKS = 4
+
     def __init__(self, predictor, objective: Objective, params: PoseParams, lo, hi, step_kpa: float = 0.25,
                  interrupt=None) -> None:
         self.predictor = predictor
@@ -176,6 +192,12 @@ class ModelObjective:
             self.solves += 1
             self.compute_s += time.perf_counter() - t0
         return self._cache[key]
+
+    def add(self, prediction, compute_s: float) -> None:
+        """Take a prediction made before this objective existed (counted as one of its solves)."""
+        self._cache[np.round(np.asarray(prediction.a_kpa, float), 9).tobytes()] = prediction
+        self.solves += 1
+        self.compute_s += compute_s
 
     def evaluate(self, a, xi) -> Evaluation:
         p = self.predict(a)
@@ -242,8 +264,10 @@ class ModelObjective:
                     break
                 jac, reused = None, False  # the given Jacobian sees no descent: differences before giving up
                 continue
+            # backtrack on the nonlinear model from a Jacobian by differences; a secant (or given)
+            # Jacobian whose full step does not descend has misled: differences at once, not halvings
             t = 1.0
-            for _ in range(4):  # backtrack on the nonlinear model
+            for _ in range(self.BACKTRACKS if fresh else 1):
                 a_c = np.minimum(np.maximum(a + t * step[: self.k], box_lo), box_hi)
                 xi_c = xi + t * step[self.k:] if self.params.n else xi
                 r_c = corrected(a_c, xi_c)
@@ -722,10 +746,13 @@ class ModelSolver(ResidualSolver):
             self.predictor = self.predictor()  # a factory: build the skin model now, in the solver's thread
         # Mask and pose from the given frame: the plan comes before any scan.
         self.objective.restrict_to_target(self.pose.pose)
+        t0 = time.perf_counter()
         zero = self.predictor.predict(self.a0)
+        zero_s = time.perf_counter() - t0
         self.params = PoseParams.for_estimator(self.pose, zero.points_m[self.objective.mask].mean(axis=0))
         self.model = ModelObjective(self.predictor, self.objective, self.params, self.lo, self.hi,
                                     opts.model_step_kpa, interrupt=lambda: self.interrupt())
+        self.model.add(zero, zero_s)
         # Multi-start on the model (no actuation): the given start and mid-range.
         best, best_jac = None, None
         for start in (self.a0, 0.5 * (self.lo + self.hi)):
