@@ -484,12 +484,13 @@ class ResidualSolver(Solver):
                      "predicted": list(self.predicted)}
         return res
 
-    def _moved_mm(self, move_mm: np.ndarray) -> float:
-        """How far the skin moved, from the movement of each counted sample (mm): the largest over the
-        chambers' regions of the median in the region. The median is robust to the spline's jitter in
-        holes and at the flanks; the largest over every region, not the probed chamber's own, because a
-        channel may drive another chamber than the rig file says (a rig wired in another order) — judged
-        on its own region, such a probe would look flat and its floor would climb past the answer."""
+    def _region_median_mm(self, move_mm: np.ndarray) -> float:
+        """How far the skin moved (or a prediction is off), from a distance per counted sample (mm): the
+        largest over the chambers' regions of the median in the region. The median is robust to the
+        spline's jitter in holes and at the flanks; the largest over every region, not a probed chamber's
+        own, because a channel may drive another chamber than the rig file says (a rig wired in another
+        order) — judged on its own region, such a probe would look flat and its floor would climb past
+        the answer."""
         regions = (self.objective.weights[self.objective.mask] > 0).T
         return max((float(np.median(move_mm[reg])) for reg in regions if reg.any()), default=0.0)
 
@@ -502,11 +503,15 @@ class ResidualSolver(Solver):
         return need
 
     def _answered(self, base: Record, probe: Record, chamber: int) -> bool:
-        """Did the skin move measurably between the base and a probe of ``chamber`` (see ``_moved_mm``)?"""
+        """Did the skin move measurably between the base and a probe of ``chamber`` (see ``_region_median_mm``)?"""
         counted = self.objective.mask
         disp_mm = np.linalg.norm(probe.obs.points_m[counted] - base.obs.points_m[counted], axis=1) * MM_PER_M
         dp = float(np.max(np.abs(probe.a_kpa - base.a_kpa)))
-        return self._moved_mm(disp_mm) > self._response_need_mm(dp)
+        return self._region_median_mm(disp_mm) > self._response_need_mm(dp)
+
+    def _probe_kpa(self, chamber: int, base: Record) -> float:
+        """How far a probe of ``chamber`` from ``base`` goes up: ``probe_kpa``."""
+        return self.options.probe_kpa
 
     def _probe(self, chambers=None, climb_worse: bool = True):
         """J = ∂r/∂a from one forward probe per chamber; a probe the skin does not answer moves the base up
@@ -521,7 +526,8 @@ class ResidualSolver(Solver):
             while True:
                 base = self.base
                 a = base.a_kpa.copy()
-                h = h0 if a[i] + h0 <= self.hi[i] else -min(h0, a[i] - self.lo[i])
+                up = self._probe_kpa(i, base)
+                h = up if a[i] + up <= self.hi[i] else -min(h0, a[i] - self.lo[i])
                 if h == 0.0:
                     break
                 a[i] += h
@@ -620,12 +626,15 @@ class ModelSolver(ResidualSolver):
     """
 
     name = "model"
-    # The model is borne out at a measured point when its predicted samples lie within this many
-    # times the measured sample noise of the scanned ones, or within MATCH_MM (root mean square over
-    # the counted samples). MATCH_MM: on a plant that is its model the two still differ by the
-    # prediction's half-resolution scan and the plant's noisy one, 0.35 mm rms on the coarse test rig.
+    # The model is borne out at a measured point when, in every chamber's region, the median distance
+    # between its predicted samples and the scanned ones is within MATCH_SIGMAS times the measured
+    # sample noise, or within MATCH_MM. A median, not a root mean square: the scan's holes and flanks
+    # put a few samples of every scan millimetres off (on a plant that is its model, 600 skin nodes: rms
+    # 0.4–0.9 mm over the samples, region medians 0.045–0.057 mm at σ ≈ 0.035 mm), while a model that
+    # is wrong moves a region's bulk (the cable-net plants inflated: region medians 3–12 mm).
+    # MATCH_MM: about three times those medians, for a plant with almost no noise.
     MATCH_SIGMAS = 3.0
-    MATCH_MM = 0.5
+    MATCH_MM = 0.15
     # A measured pair is a look at the slope at the base when it lies within this many probes of it.
     LOOK_RADIUS_PROBES = 2.0
     # A chamber counts as seen along the measured pairs when its unit vector lies in their span up to
@@ -660,25 +669,27 @@ class ModelSolver(ResidualSolver):
         """Does the scan of the base bear out the model's prediction of it (within MATCH_SIGMAS σ)?"""
         if not np.isfinite(self.noise_mm) or self.noise_mm <= 0:
             return False
-        rms = self._mismatch_rms_mm(base)
-        self.match.append({"actuation": base.actuation, "mismatch_rms_mm": rms, "noise_mm": self.noise_mm})
-        return rms <= max(self.MATCH_SIGMAS * self.noise_mm, self.MATCH_MM)
+        mm = self._mismatch_mm(base)
+        self.match.append({"actuation": base.actuation, "mismatch_mm": mm, "noise_mm": self.noise_mm})
+        return mm <= max(self.MATCH_SIGMAS * self.noise_mm, self.MATCH_MM)
 
-    def _mismatch_rms_mm(self, base: Record) -> float:
+    def _mismatch_mm(self, base: Record) -> float:
+        """How far the model's prediction of the base lies from its scan: the largest over the chambers'
+        regions of the median distance between predicted and scanned samples (mm)."""
         c = self._r(base) - self.model.evaluate(base.a_kpa, self.xi).r
         self._sync_counts()
-        return float(np.sqrt(np.mean(np.sum(c.reshape(-1, 6)[:, :3] ** 2, axis=1))))
+        return self._region_median_mm(np.linalg.norm(c.reshape(-1, 6)[:, :3], axis=1))
 
     def _model_matches(self, base: Record) -> bool:
         """``_borne_out`` without the report: does the model predict the base's scan?"""
         if not np.isfinite(self.noise_mm) or self.noise_mm <= 0:
             return False
-        return self._mismatch_rms_mm(base) <= max(self.MATCH_SIGMAS * self.noise_mm, self.MATCH_MM)
+        return self._mismatch_mm(base) <= max(self.MATCH_SIGMAS * self.noise_mm, self.MATCH_MM)
 
     def _column_answers(self, chamber: int) -> bool:
         """Does J say the skin moves measurably for a probe of this chamber (as ``_answered`` judges a probe)?"""
         move_mm = np.linalg.norm(self.jac[:, chamber].reshape(-1, 6)[:, :3], axis=1) * self.options.probe_kpa
-        return self._moved_mm(move_mm) > self._response_need_mm(self.options.probe_kpa)
+        return self._region_median_mm(move_mm) > self._response_need_mm(self.options.probe_kpa)
 
     def _unseen(self) -> list[int]:
         """Chambers to probe before the job may stop: the fewest that, with the measured pairs near the
@@ -717,6 +728,30 @@ class ModelSolver(ResidualSolver):
             e = np.eye(self.k)[i] - basis @ (basis.T @ np.eye(self.k)[i])
             basis = np.column_stack((basis, e / np.linalg.norm(e)))
         return sorted(unseen)
+
+    def _probe_kpa(self, chamber: int, base: Record) -> float:
+        """A probe goes up by ``probe_kpa``, or by more of them until the model says the skin answers it:
+        below the model's opening pressure a probe would show the plateau the model already predicts, and
+        cost an actuation for it (a plant that opens later still walks on from there)."""
+        h0 = self.options.probe_kpa
+        need = self._response_need_mm(h0)
+        if base is self._m_base:  # the model's slope here says the skin answers: no solve to ask it
+            slope = np.linalg.norm(self._m_jac[:, chamber].reshape(-1, 6)[:, :3], axis=1)
+            if self._region_median_mm(slope * h0) > need:
+                return h0
+        a = base.a_kpa
+        mask = self.objective.mask
+        at_base = self.model.predict(a).points_m[mask]
+        h = h0
+        while a[chamber] + h + h0 <= self.hi[chamber]:
+            ap = a.copy()
+            ap[chamber] += h
+            move_mm = np.linalg.norm(self.model.predict(ap).points_m[mask] - at_base, axis=1) * MM_PER_M
+            if self._region_median_mm(move_mm) > need:
+                break
+            h += h0
+        self._sync_counts()
+        return h
 
     def _joint_tried(self, base: Record) -> bool:
         radius = self.LOOK_RADIUS_PROBES * self.options.probe_kpa

@@ -139,3 +139,26 @@ def test_a_rig_wired_in_another_order_is_solved_to_its_setpoint(name):
     p = truth.predict(res.a_opt_kpa)
     assert solver.objective.evaluate(p.points_m, p.normals, solver.pose.pose).mean_err_mm < 0.3
     assert res.actuations < 30, res.reason
+
+
+def test_on_a_plant_that_is_its_model_a_body_is_done_in_three_actuations():
+    """Plant = model (the sim with the e2e rig's 600-node skin and the rig's camera; the demo's body dev_02 in
+    its given frame): the plan, a corrected re-plan and a look at the chamber the plan leaves at zero.
+    Before: 14 actuations (the budget) — the model was judged wrong by the rms of its mismatch, which a
+    few samples in the scan's holes put at 0.4–0.9 mm (its region medians: 0.05 mm), so the solver
+    probed every chamber and stepped on noise; and a look at the belly walked through the flat range
+    below the model's own opening pressure (two actuations for one look)."""
+    from optimizer_service.sim_plant import SimPlant
+    from shared.geometry import bodies_dir, load_mesh
+
+    rig = load_rig()
+    rig = msgspec.structs.replace(rig, simulation=msgspec.structs.replace(rig.simulation, nodes=600))
+    target = load_mesh(bodies_dir() / "dev_02_roi.ply", units="m")
+    solver, sampler = setup_solver(rig, target, solver="model", predictor=SkinPredictor(rig), pose_mode="fixed",
+                                   max_actuations=MAX_ACTUATIONS)
+    res = drive(solver, SimPlant(rig, seed=1), sampler).result
+    assert res.actuations <= 3, ([(h.kind, np.round(h.a_kpa, 2).tolist()) for h in res.history], res.reason)
+    assert "noise floor" in res.reason, res.reason
+    assert res.history[-1].a_kpa[3] > 0.0, "the belly, left at zero by the plan, had no look"
+    # the model is right here: the answer stays by the plan
+    assert np.abs(res.a_opt_kpa - res.history[0].a_kpa).max() < 0.5, (res.a_opt_kpa, res.history[0].a_kpa)
