@@ -31,7 +31,7 @@ sys.path.insert(0, str(ROOT))
 
 from optimizer_service.driver import drive  # noqa: E402
 from optimizer_service.model import SkinPredictor  # noqa: E402
-from optimizer_service.residual import PoseParams, fit_pose, limit_blas_threads  # noqa: E402
+from optimizer_service.residual import PoseParams, fit_pose  # noqa: E402
 from optimizer_service.sim_plant import SimPlant  # noqa: E402
 from optimizer_service.solvers import setup_solver  # noqa: E402
 from shared.config import load_rig  # noqa: E402
@@ -122,11 +122,7 @@ def main(argv=None) -> int:
     ap.add_argument("--pose-mode", default="fixed")
     ap.add_argument("--profile", default=None, help="write a cProfile of the runs to this file")
     ap.add_argument("--out", default=None, help="append one JSON line per case to this file")
-    ap.add_argument("--blas-threads", choices=["default", "one"], default="one",
-                    help="one: the optimizer's own setting (limit_blas_threads); default: OpenBLAS's")
     args = ap.parse_args(argv)
-    if args.blas_threads == "one":
-        limit_blas_threads()
     model_rig = with_nodes(load_rig(RIGS / f"{args.rig}.toml", calibration=True), args.nodes)
     profile = cProfile.Profile() if args.profile else None
     rows = []

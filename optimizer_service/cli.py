@@ -73,11 +73,8 @@ def solve_main(argv: list[str] | None = None) -> int:
     from optimizer_service.solvers import Record, setup_solver
     from optimizer_service.targets import default_pose_mode, load_target, write_registration
 
-    from optimizer_service.residual import limit_blas_threads
-
     parser = solve_parser()
     args = parser.parse_args(argv)
-    limit_blas_threads()
     try:
         rig = load_rig(args.rig, calibration=True)
         if args.initial is not None:

@@ -28,19 +28,6 @@ from shared.errors import MannequinError
 from shared.units import MM_PER_M
 
 
-# The solvers' dense algebra is small (≤ 2000 rows × ≤ 10 columns: a bounded step, a pose fit): OpenBLAS's
-# worker threads cost far more CPU there than they save (a 1950 × 10 bounded step: 23 ms of CPU with the
-# default threads on the loaded 2-core machine, 0.5 ms with one; docs/BENCHMARKS.md, solver3).
-BLAS_THREADS = 1
-
-
-def limit_blas_threads() -> None:
-    """Run this process's BLAS on BLAS_THREADS threads (the optimizer's processes: its service, ``solve``)."""
-    from threadpoolctl import threadpool_limits
-
-    threadpool_limits(limits=BLAS_THREADS, user_api="blas")
-
-
 # ---- pose as least-squares unknowns -------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -159,7 +146,7 @@ class ModelObjective:
     every model solve: planning ends at once on a stop.
     """
 
-    # Halvings of a step on a Jacobian by differences before the plan gives up.
+    # Halvings of a step before the plan takes differences (or, on a Jacobian by differences, gives up).
     BACKTRACKS = 4
 
     def __init__(self, predictor, objective: Objective, params: PoseParams, lo, hi, step_kpa: float = 0.25,
@@ -264,10 +251,8 @@ class ModelObjective:
                     break
                 jac, reused = None, False  # the given Jacobian sees no descent: differences before giving up
                 continue
-            # backtrack on the nonlinear model from a Jacobian by differences; a secant (or given)
-            # Jacobian whose full step does not descend has misled: differences at once, not halvings
             t = 1.0
-            for _ in range(self.BACKTRACKS if fresh else 1):
+            for _ in range(self.BACKTRACKS):  # backtrack on the nonlinear model
                 a_c = np.minimum(np.maximum(a + t * step[: self.k], box_lo), box_hi)
                 xi_c = xi + t * step[self.k:] if self.params.n else xi
                 r_c = corrected(a_c, xi_c)

@@ -323,10 +323,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from optimizer_service.residual import limit_blas_threads
-
     args = build_parser().parse_args(argv)
-    limit_blas_threads()
     try:
         rig = load_rig(args.rig)
         rig_path = Path(args.rig) if args.rig else DEFAULT_RIG

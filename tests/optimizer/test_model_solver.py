@@ -141,13 +141,16 @@ def test_a_rig_wired_in_another_order_is_solved_to_its_setpoint(name):
     assert res.actuations < 30, res.reason
 
 
-def test_on_a_plant_that_is_its_model_a_body_is_done_in_three_actuations():
+def test_on_a_plant_that_is_its_model_a_body_is_done_in_four_actuations():
     """Plant = model (the sim with the e2e rig's 600-node skin and the rig's camera; the demo's body dev_02 in
-    its given frame): the plan, a corrected re-plan and a look at the chamber the plan leaves at zero.
+    its given frame): the plan, corrected re-plans and one look at the chamber the plan leaves at zero.
     Before: 14 actuations (the budget) — the model was judged wrong by the rms of its mismatch, which a
     few samples in the scan's holes put at 0.4–0.9 mm (its region medians: 0.05 mm), so the solver
     probed every chamber and stepped on noise; and a look at the belly walked through the flat range
-    below the model's own opening pressure (two actuations for one look)."""
+    below the model's own opening pressure (two actuations for one look). Now 4: the second re-plan
+    predicts 45 mm², above the split-scan noise floor (15 mm²) though within the scatter of D between
+    two scans at one pressure (std 30 mm² a scan), so it is taken (the noise floor: docs/BENCHMARKS.md,
+    solver3)."""
     from optimizer_service.sim_plant import SimPlant
     from shared.geometry import bodies_dir, load_mesh
 
@@ -157,8 +160,11 @@ def test_on_a_plant_that_is_its_model_a_body_is_done_in_three_actuations():
     solver, sampler = setup_solver(rig, target, solver="model", predictor=SkinPredictor(rig), pose_mode="fixed",
                                    max_actuations=MAX_ACTUATIONS)
     res = drive(solver, SimPlant(rig, seed=1), sampler).result
-    assert res.actuations <= 3, ([(h.kind, np.round(h.a_kpa, 2).tolist()) for h in res.history], res.reason)
+    kinds = [h.kind for h in res.history]
+    assert res.actuations <= 4, ([(h.kind, np.round(h.a_kpa, 2).tolist()) for h in res.history], res.reason)
     assert "noise floor" in res.reason, res.reason
-    assert res.history[-1].a_kpa[3] > 0.0, "the belly, left at zero by the plan, had no look"
+    # one look, at the belly the plan left at zero, and far enough that the skin answers it
+    assert kinds.count("probe") + kinds.count("look") == 1, kinds
+    assert res.history[-1].a_kpa[3] >= 2 * solver.options.probe_kpa, res.history[-1].a_kpa
     # the model is right here: the answer stays by the plan
     assert np.abs(res.a_opt_kpa - res.history[0].a_kpa).max() < 0.5, (res.a_opt_kpa, res.history[0].a_kpa)
