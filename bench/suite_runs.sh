@@ -21,12 +21,12 @@ for _ in $(seq "$spinners"); do
     pids+=($!)
 done
 
-commit=$(git -C "$repo" rev-parse --short HEAD)
 echo "| run | commit | spinners | load avg start → end | pytest wall | result |"
 echo "| --- | --- | --- | --- | --- | --- |"
 for i in $(seq "$runs"); do
     clone=$(mktemp -d)
     git clone -q "$repo" "$clone"
+    commit=$(git -C "$clone" rev-parse --short HEAD)  # each run's own: the repo may move between runs
     load0=$(cut -d' ' -f1 /proc/loadavg)
     log="$out/run-$i.log"
     (cd "$clone" && CI=true bash .ci/run) >"$log" 2>&1
