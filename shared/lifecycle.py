@@ -10,20 +10,48 @@ import signal
 import stat
 import sys
 import threading
+import time
 from typing import Callable
 
 
-class SignalStop(threading.Event):
-    """A stop event that signals set; ``received`` lists the signals that came, in order (a command's
-    exit status may depend on which: Ctrl-C is 130, a service manager's SIGTERM a clean 0)."""
+# How often a SignalStop's wait looks at its flag.
+STOP_POLL_S = 0.05
+
+
+class SignalStop:
+    """A stop flag with :class:`threading.Event`'s interface that a signal handler may set.
+
+    ``threading.Event`` cannot be set from a handler: the handler runs in the main thread between two of
+    its bytecodes, and when those were inside ``Event.wait`` (holding the event's lock) ``set`` waits for
+    that lock for ever. Seen: a service stuck in ``Event.set`` under its own ``wait``, never stopping on
+    SIGTERM, about 1 run in 10 (tests/deploy/test_launcher.py, the launcher SIGKILLed). Here no method
+    takes a lock: setting is one assignment, and ``wait`` polls every STOP_POLL_S. ``received`` lists the
+    signals that came, in order (Ctrl-C's exit status is 130, a service manager's SIGTERM a clean 0).
+    """
 
     def __init__(self):
-        super().__init__()
+        self._flag = False
         self.received: list[int] = []
+
+    def set(self) -> None:
+        self._flag = True
+
+    def is_set(self) -> bool:
+        return self._flag
+
+    def wait(self, timeout: float | None = None) -> bool:
+        """True once set; False if ``timeout`` seconds passed first."""
+        deadline = None if timeout is None else time.monotonic() + timeout
+        while not self._flag:
+            left = STOP_POLL_S if deadline is None else min(deadline - time.monotonic(), STOP_POLL_S)
+            if left <= 0:
+                return False
+            time.sleep(left)
+        return True
 
     def on_signal(self, signum, _frame=None) -> None:
         self.received.append(signum)
-        self.set()
+        self._flag = True
 
 
 def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)) -> SignalStop:
@@ -34,7 +62,7 @@ def stop_on_signals(signals=(signal.SIGINT, signal.SIGTERM)) -> SignalStop:
     return stop
 
 
-def wait_until_stopped(stop: threading.Event, poll_s: float = 0.5) -> None:
+def wait_until_stopped(stop: SignalStop | threading.Event, poll_s: float = 0.5) -> None:
     """Block until ``stop`` is set. The wait is timed: with Zenoh's threads about, an untimed wait
     was seen never to run the SIGTERM handler (about 1 run in 5 under the launcher)."""
     while not stop.wait(poll_s):

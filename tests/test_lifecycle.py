@@ -30,3 +30,31 @@ def test_signals_only_record_the_first_reason_and_count_every_one():
         stop.uninstall()
     assert stop.requested and stop.signals == 2 and stop.exit_code == 128 + signal.SIGHUP and stop.what() == "SIGHUP"
     assert {sig: signal.getsignal(sig) for sig in before} == before  # the previous handlers are back
+
+
+def test_a_stop_set_by_signals_while_the_main_thread_waits_on_it_never_deadlocks(tmp_path):
+    """threading.Event.set from a handler deadlocks when the signal lands inside the main thread's own
+    Event.wait (the handler waits for the lock its thread holds): a service stuck like that never stopped
+    on SIGTERM after its launcher was SIGKILLed. A child process, so a deadlock fails instead of hanging."""
+    import subprocess
+    import sys
+
+    from tests.support import ROOT
+
+    script = tmp_path / "signals.py"
+    script.write_text(
+        "import os, signal, threading, time\n"
+        "from shared.lifecycle import stop_on_signals\n"
+        "stop = stop_on_signals((signal.SIGUSR1,))\n"
+        "done = threading.Event()\n"
+        "def fire():\n"
+        "    for _ in range(300):\n"
+        "        os.kill(os.getpid(), signal.SIGUSR1)\n"
+        "        time.sleep(0.002)\n"
+        "    done.set()\n"
+        "threading.Thread(target=fire, daemon=True).start()\n"
+        "while not done.is_set():\n"
+        "    stop.wait(0.0005)\n"
+        "print('received', len(stop.received))\n")
+    out = subprocess.run([sys.executable, str(script)], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and out.stdout.strip() == "received 300", out.stdout[-500:] + out.stderr[-500:]

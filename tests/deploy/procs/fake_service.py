@@ -12,11 +12,11 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from pathlib import Path
 
 from shared.keys import Keys
+from shared.lifecycle import SignalStop
 from shared.session import ServiceSession, make_zenoh_config
 
 
@@ -44,7 +44,7 @@ def main(argv=None) -> int:
         f.write(json.dumps({"start": start_no, "pid": os.getpid(), "t": time.monotonic(),
                             "grandchild": grandchild.pid if grandchild else None}) + "\n")
 
-    stop = threading.Event()
+    stop = SignalStop()  # set from a signal handler: not a threading.Event (shared.lifecycle)
     signal.signal(signal.SIGTERM, signal.SIG_IGN if args.ignore_term else (lambda *_: stop.set()))
     signal.signal(signal.SIGINT, lambda *_: stop.set())
     conf = make_zenoh_config(mode="client", connect=[args.connect], listen=[])

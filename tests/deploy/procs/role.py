@@ -18,6 +18,7 @@ import zenoh
 
 from shared import messages
 from shared.keys import Keys
+from shared.lifecycle import SignalStop
 from shared.session import ServiceSession, make_zenoh_config, services_present
 
 
@@ -30,7 +31,7 @@ def _config(args) -> zenoh.Config:
 
 
 def listen(args, keys: Keys) -> int:
-    stop = threading.Event()
+    stop = SignalStop()  # set from a signal handler: not a threading.Event (shared.lifecycle)
     for sig in (signal.SIGTERM, signal.SIGINT):
         signal.signal(sig, lambda *_: stop.set())
     with ServiceSession(args.role, keys, _config(args)) as s:
