@@ -55,6 +55,8 @@ def test_a_stop_set_by_signals_while_the_main_thread_waits_on_it_never_deadlocks
         "threading.Thread(target=fire, daemon=True).start()\n"
         "while not done.is_set():\n"
         "    stop.wait(0.0005)\n"
-        "print('received', len(stop.received))\n")
+        "print('set', stop.is_set(), 'received', len(stop.received))\n")
     out = subprocess.run([sys.executable, str(script)], cwd=ROOT, capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0 and out.stdout.strip() == "received 300", out.stdout[-500:] + out.stderr[-500:]
+    assert out.returncode == 0, out.stdout[-500:] + out.stderr[-500:]
+    said = out.stdout.split()  # signals sent close together may coalesce: at least one came, at most 300
+    assert said[:2] == ["set", "True"] and 1 <= int(said[3]) <= 300, out.stdout
