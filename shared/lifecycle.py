@@ -129,7 +129,7 @@ class OwnerStop:
     """
 
     def __init__(self) -> None:
-        self.event = threading.Event()
+        self.event = SignalStop()  # set from its handlers: a threading.Event there can deadlock (SignalStop)
         self.reason: int | None = None  # the first signal's number, or SIGPIPE for closed output
         self.signals = 0
         # True while no job is owned (starting a stack, a computation): a signal then also raises
