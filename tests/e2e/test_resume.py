@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow
 
 @pytest.mark.parametrize("solver, killed_after, limits", [
     ("hybrid", 3, {"max_steps": 1}),  # killed inside its first GDS step, between probes
-    ("model", 1, {"options": {"max_actuations": 3}}),  # replayed plan, then at least one new actuation
+    ("model", 1, {"options": {"max_actuations": 2}}),  # replayed plan, then one new actuation
     ("lm", 1, {"options": {"max_actuations": 4}}),  # lm spends its whole budget: 4 still goes on after the replay
 ])
 def test_kill_9_mid_job_then_resume_repeats_no_finished_actuation(stack, client, keys, progress, solver,
