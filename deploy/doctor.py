@@ -303,7 +303,9 @@ def _device_direct(rig, timeout_s) -> tuple[Check, DeviceReading]:
     bridge = Bridge(rig, on_state=states.append).start()
     try:
         deadline = time.monotonic() + timeout_s
-        while time.monotonic() < deadline and bridge.supervisor.mode != "inactive":
+        # inactive and measured: until its first sensor report the bridge publishes 0 kPa (display only), which
+        # an average must not take in (a board polled channel by channel reports after its handshake)
+        while time.monotonic() < deadline and (bridge.supervisor.mode != "inactive" or bridge.measured is None):
             time.sleep(0.02)
         n = len(states)
         t_end = time.monotonic() + 0.5

@@ -280,8 +280,13 @@ def test_firmware_watchdog_fires_when_the_host_stops_commanding(rig_factory):
         t_coast = emu.sim_time_s + 0.25  # the motor's 50 ms lag lets it coast briefly after the stop
         wait_until(lambda: emu.sim_time_s > t_coast, 2, "coasting over")
         pos = emu.firmware.plant.position.copy()
-        reports = [f.message for f in frames if isinstance(f.message, p.SensorReport)]
-        assert reports[-1].status & p.STATUS_WATCHDOG_TRIPPED
+
+        def last_report_tripped():  # the frames read so far may end before the report of the fault's own tick
+            frames.extend(x for x in dec.feed(port.read(4096)) if isinstance(x, p.Frame))
+            reports = [f.message for f in frames if isinstance(f.message, p.SensorReport)]
+            return bool(reports) and bool(reports[-1].status & p.STATUS_WATCHDOG_TRIPPED)
+
+        wait_until(last_report_tripped, 2, "a sensor report with the watchdog's status bit")
         t_end = emu.sim_time_s + 0.3
         wait_until(lambda: emu.sim_time_s > t_end, 2, "0.3 s more")
         np.testing.assert_allclose(emu.firmware.plant.position, pos, atol=2e-3)  # coasting stopped

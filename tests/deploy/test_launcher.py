@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import os
+import re
 import signal
 import threading
 from pathlib import Path
@@ -100,12 +101,13 @@ def test_crash_restarts_with_growing_backoff(tmp_path):
         runs = starts(st)
         assert [r["start"] for r in runs] == [1, 2, 3, 4]
         gaps = [b["t"] - a["t"] for a, b in zip(runs, runs[1:])]
-        # each gap is at least the back-off (0.3, 0.6, 1.2 s) and they grow
+        # each gap between two starts is at least its back-off (0.3, 0.6, 1.2 s); the gaps themselves need not
+        # grow: each also holds a start-up (Python's imports), which on a loaded machine varies by more
         for gap, backoff in zip(gaps, (0.3, 0.6, 1.2)):
             assert gap >= backoff, (gaps, out.text())
-        assert gaps[0] < gaps[1] < gaps[2]
         assert stack.states()["crashy"].starts == 4
-    assert "exited with code 3" in out.text() and "restarting in 1.2 s" in out.text()
+    assert "exited with code 3" in out.text()
+    assert re.findall(r"restarting in ([0-9.]+) s", out.text()) == ["0.3", "0.6", "1.2"], out.text()
 
 
 def test_gives_up_on_a_service_that_keeps_crashing(tmp_path):
