@@ -118,9 +118,16 @@ class VirtualSource:
         self.ticker = _Ticker(self.cfg.rate_hz)
         self._mesh_seq = None
         self._mesh = None
+        self._frame = 0  # the noise draw of the next frame, carried across a close and re-open
+        self._closed = False
 
     def open(self) -> None:
         self.ticker = _Ticker(self.cfg.rate_hz)
+        if self._closed:
+            from simulation.virtual_scanner import VirtualScanner
+
+            self.scanner = VirtualScanner(self.cfg)
+            self._closed = False
 
     def frames(self, stop: threading.Event) -> Iterator[RawFrame]:
         last_new = time.monotonic()
@@ -140,10 +147,19 @@ class VirtualSource:
                 self.idle_ticks += 1
                 continue
             v, t, stamp_ns = self._mesh
-            yield RawFrame(self.scanner.scan(v, t), stamp_ns, f"surface {self._mesh_seq}")
+            try:
+                points = self.scanner.scan(v, t, frame=self._frame)
+            except RuntimeError:
+                if self._closed:  # closed under a thread the service's close() did not wait out
+                    return
+                raise
+            self._frame += 1
+            yield RawFrame(points, stamp_ns, f"surface {self._mesh_seq}")
 
     def close(self) -> None:
-        pass
+        """Free the ray-caster's Open3D memory (one tensor left at exit makes the process exit 1)."""
+        self._closed = True
+        self.scanner.close()
 
     def description(self) -> str:
         n = self.cfg.virtual

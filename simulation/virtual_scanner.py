@@ -43,6 +43,11 @@ class VirtualScanner:
 
     The ray bundle is built once per camera; the Open3D scene once per mesh (same vertices and
     triangles as the last call: reused). Thread-safe: scans are serialised by a lock.
+
+    :meth:`close` frees the Open3D tensors: Open3D counts its tensor memory and, if any is still
+    allocated when the process ends, exits with status 1 after printing "Memory Statistics" (its
+    ``MemoryManagerStatistic`` destructor). A scanner still referenced from a daemon thread at exit
+    (the scanner service's acquire thread on a loaded machine) made a clean SIGTERM exit 1.
     """
 
     def __init__(self, config: ScannerConfig | None = None, *, seed: int | None = None):
@@ -57,6 +62,7 @@ class VirtualScanner:
         self._scene_key: tuple[np.ndarray, np.ndarray] | None = None
         self._frame = 0
         self._lock = threading.Lock()
+        self._closed = False
 
     @property
     def n_rays(self) -> int:
@@ -95,6 +101,8 @@ class VirtualScanner:
         if t.min() < 0 or t.max() >= len(v):
             raise ValueError("scan: a triangle indexes a vertex that does not exist")
         with self._lock:
+            if self._closed:
+                raise RuntimeError("VirtualScanner.scan after close()")
             if frame is None:
                 frame = self._frame
             self._frame = int(frame) + 1
@@ -102,6 +110,12 @@ class VirtualScanner:
             hit = scene.cast_rays(self._rays)
         rng = np.random.default_rng([self.seed, int(frame)])
         return self._observe(hit["t_hit"].numpy(), hit["primitive_normals"].numpy(), rng)
+
+    def close(self) -> None:
+        """Free the Open3D scene and rays (waits for a scan under way); a later :meth:`scan` raises."""
+        with self._lock:
+            self._closed = True
+            self._rays = self._scene = self._scene_key = None
 
     def scan_mesh(self, mesh: Mesh, frame: int | None = None) -> np.ndarray:
         """:meth:`scan` of a :class:`shared.geometry.Mesh`."""

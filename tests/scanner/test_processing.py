@@ -1,15 +1,19 @@
 """Processing steps against clouds with known answers: planes and spheres with known noise and outliers."""
 
+import subprocess
+import textwrap
+
 import msgspec
 import numpy as np
 import pytest
 
 from scanner_service.processing import (crop_mask, downsample_to_budget, estimate_normals, fuse_frames,
                                         process_cloud, remove_statistical_outliers, view_cloud)
-from shared.config import ScannerConfig
+from shared.config import ScannerConfig, load_rig
 from shared.transforms import transform_points
 from simulation.virtual_scanner import VirtualScanner
 from tests.scanner.helpers import noise_free, plane_cloud, plane_mesh, sphere_cap
+from tests.support import PYTHON, ROOT
 
 
 def test_extrinsic_maps_scanner_points_into_the_mannequin_frame():
@@ -166,3 +170,30 @@ def test_fusion_median_by_one_sort_equals_nanmedian():
         seen[:, 0] |= ~seen.any(axis=1)  # every cell seen at least once
         per[~seen] = np.nan
         np.testing.assert_allclose(_nanmedian_frames(per, seen), np.nanmedian(per, axis=1), rtol=0, atol=1e-15)
+
+
+def test_a_closed_virtual_scanner_leaves_no_open3d_memory_for_the_exit_status(tmp_path):
+    """Open3D exits 1 at the end of a process that still holds one of its tensors (the scanner service,
+    SIGTERMed on a loaded machine, with a daemon thread still referencing its ray-caster: series run 2 of
+    session 7). close() frees them; the service's source calls it."""
+    script = tmp_path / "hold.py"
+    script.write_text(textwrap.dedent("""
+        import sys, threading, time
+        import numpy as np
+        from shared.config import load_rig
+        from simulation.virtual_scanner import VirtualScanner
+        scanner = VirtualScanner(load_rig().scanner)
+        scanner.scan(np.array([[0, 0, 0.0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
+        if sys.argv[1] == "close":
+            scanner.close()
+        threading.Thread(target=lambda held=scanner: time.sleep(60), daemon=True).start()  # alive at exit
+    """))
+    codes = {how: subprocess.run([PYTHON, str(script), how], cwd=ROOT, capture_output=True, text=True, timeout=120)
+             for how in ("keep", "close")}
+    assert codes["keep"].returncode == 1 and "Memory Statistics" in codes["keep"].stdout + codes["keep"].stderr, \
+        "Open3D no longer exits 1 on a tensor held at exit: the pitfall in docs/pitfalls.md may be gone"
+    assert codes["close"].returncode == 0, codes["close"].stdout + codes["close"].stderr
+    closed = VirtualScanner(load_rig().scanner)
+    closed.close()
+    with pytest.raises(RuntimeError, match="after close"):
+        closed.scan(np.array([[0, 0, 0.0], [1, 0, 0], [0, 1, 0]]), np.array([[0, 1, 2]]))
