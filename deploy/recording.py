@@ -244,6 +244,8 @@ def record_main(argv: list[str] | None = None) -> int:
                     rec = None
                 if rec is not None and rec.key != keys.health("record"):
                     recorder.add(rec)
+                    if rec.encoding == LIVELINESS_ENCODING:  # who came and went, as it is recorded
+                        print(f"{prog}: {rec.key} {'appeared' if rec.payload == b'put' else 'went away'}", flush=True)
                 if args.count and recorder.count >= args.count:
                     break
                 if deadline is not None and time.monotonic() >= deadline:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 import time
 
 import numpy as np
@@ -73,6 +74,11 @@ def test_record_then_replay_round_trip(router, tmp_path):
             pubs = {k: s.track(s.session.declare_publisher(k, congestion_control=zenoh.CongestionControl.BLOCK))
                     for k in {k for k, _, _ in sent}}
             wait_until(lambda: all(p.matching_status for p in pubs.values()), 20, "the recorder's subscriber")
+            # a publisher matches once ANY subscriber is routed (seen: the stream sent while the second
+            # recorder's was not, under load). Each recorder declares its data subscriber, then its
+            # liveliness one on the same link: the router hands it our token only after both
+            for rec in (rec1, fox):
+                rec.wait_for(re.escape(f"mannequin record: {KEYS.health('producer')} appeared"), 20)
             t0 = time.monotonic()
             for i, (key, payload, _) in enumerate(sent):
                 time.sleep(max(t0 + i * GAP_S - time.monotonic(), 0))  # a paced stream, not a wait on an outcome
