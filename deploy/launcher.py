@@ -453,7 +453,7 @@ class Stack:
         try:
             popen = subprocess.Popen(list(spec.argv), cwd=self.cwd, env=env, stdin=subprocess.DEVNULL,
                                      stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-                                     errors="replace", bufsize=1, start_new_session=True,
+                                     errors="replace", bufsize=1, process_group=0,
                                      preexec_fn=functools.partial(_die_with_parent, os.getpid()))
         except OSError as exc:
             self._out.line(spec.name, f"cannot start {spec.argv[0]!r}: {exc.strerror or exc}")

@@ -82,6 +82,11 @@ def test_ready_by_line_and_liveliness_then_clean_stop(tmp_path):
         assert {"alpha", "beta"} <= stack.alive()
         pids = [starts(a)[0]["pid"], starts(b)[0]["pid"], starts(b)[0]["grandchild"]]
         assert all(pid_alive(p) for p in pids)
+        # each child leads a process group of its own (stopped as a group, away from the terminal's
+        # Ctrl-C) but stays in the launcher's session: with autogroup scheduling (Linux's default on
+        # desktops) each session shares the CPU equally, so a service in a session of its own would make
+        # the nice values that order the services (shared/priority.py) count for nothing between them
+        assert os.getpgid(pids[0]) == pids[0] and os.getsid(pids[0]) == os.getsid(0)
     states = stack.states()
     assert {n: st.state for n, st in states.items()} == {"alpha": "stopped", "beta": "stopped"}
     assert states["alpha"].last_exit == 0 and states["beta"].last_exit == 0  # they exited on SIGTERM

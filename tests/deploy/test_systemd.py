@@ -70,6 +70,7 @@ def test_the_bridge_may_raise_its_loop_to_real_time_and_the_optimizer_runs_below
     assert bridge["CPUSchedulingPolicy"] == "other" and int(bridge["Nice"]) < 0  # real time: the loop thread only
     optimizer = _unit(UNITS / "mannequin@optimizer.service.d" / "priority.conf")["Service"]
     assert optimizer["CPUSchedulingPolicy"] == "batch" and 0 < int(optimizer["Nice"]) <= priority.BACKGROUND_NICE
+    assert int(optimizer["CPUWeight"]) < 100  # between units (cgroups) only the weight counts, not Nice=
 
 
 def _environment(path: Path) -> dict[str, str]:
