@@ -14,6 +14,7 @@ import re
 import sys
 import threading
 import time
+import uuid
 from pathlib import Path
 
 import zenoh
@@ -362,7 +363,7 @@ def _submit_and_follow(args, make_request, prog: str, precheck=None) -> int:
     threading.Thread(target=build, name="build-request", daemon=True).start()
     try:
         keys = Keys(rig.name)
-        with ServiceSession(f"client-{int(time.time() * 1000) % 100000}", keys, zenoh_config_from_args(args, rig)) as ss:
+        with ServiceSession(f"client-{uuid.uuid4().hex[:8]}", keys, zenoh_config_from_args(args, rig)) as ss:
             if "optimizer" not in services_present(ss.session, keys, 2.0):
                 if not (done.is_set() and isinstance(built.get("exc"), MannequinError)):  # else: the bad argument
                     raise ServiceUnavailable(f"no optimizer service on rig {keys.rig!r} (no health/optimizer "
