@@ -33,12 +33,20 @@ class LimitError(PlantError, ValueError):
 
 @dataclass(frozen=True)
 class Measurement:
-    """What one settled actuation yields: a scan in the mannequin frame and the measured pressures."""
+    """What one settled actuation yields: a scan in the mannequin frame and the measured pressures.
+
+    ``repeat_points_m``: another capture of the same settled skin, with no actuation between (the
+    rig's settling check ends with two captures that agree; a simulated plant scans twice). The
+    scatter between the two is the scan noise the solvers' stop and acceptance rules use; a plant
+    that has no second capture leaves it None.
+    """
 
     points_m: np.ndarray  # (N, 3) float64, mannequin frame
     normals: np.ndarray | None  # (N, 3) unit normals, or None when the scanner gives none
     pressure_kpa: np.ndarray  # (k,) measured pressures once settled
     setpoint_kpa: np.ndarray  # (k,) what was asked for
+    repeat_points_m: np.ndarray | None = None  # (M, 3) a second capture at the same setpoint, or None
+    repeat_normals: np.ndarray | None = None  # (M, 3) its normals, or None
 
     def __post_init__(self) -> None:
         p = np.asarray(self.points_m)
@@ -46,6 +54,13 @@ class Measurement:
             raise PlantError(f"scan has shape {p.shape}, expected (N, 3) with N > 0")
         if self.normals is not None and np.asarray(self.normals).shape != p.shape:
             raise PlantError(f"scan normals have shape {np.asarray(self.normals).shape}, points {p.shape}")
+        if self.repeat_points_m is not None:
+            q = np.asarray(self.repeat_points_m)
+            if q.ndim != 2 or q.shape[1] != 3 or len(q) == 0:
+                raise PlantError(f"repeat scan has shape {q.shape}, expected (M, 3) with M > 0")
+            if self.repeat_normals is not None and np.asarray(self.repeat_normals).shape != q.shape:
+                raise PlantError(f"repeat scan normals have shape {np.asarray(self.repeat_normals).shape}, "
+                                 f"points {q.shape}")
 
 
 class Plant:

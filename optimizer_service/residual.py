@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 
 from optimizer_service.objective import Evaluation, Objective
 from optimizer_service.pose import IcpRecord, PoseEstimator
-from optimizer_service.solvers import Observation, Record, Solver
+from optimizer_service.solvers import BudgetUsed, Observation, Record, Solver
 from shared.errors import MannequinError
 from shared.units import MM_PER_M
 
@@ -127,11 +127,29 @@ def bounded_gn_step(jac: np.ndarray, r: np.ndarray, lo: np.ndarray, hi: np.ndarr
 
 
 def noise_floor_mm2(ev: Evaluation, noise_mm: float) -> float:
-    """The smallest change of D that two scans can tell apart: 2·√2·σ·||r_pos|| (σ: sample noise per axis)."""
+    """The smallest change of D that two scans can tell apart: 2·√2·σ·||r_pos|| (σ: sample noise per axis).
+
+    D of a scan with independent per-axis sample noise σ scatters by 2·σ·||r_pos||, so the difference
+    of two scans by 2·√2·σ·||r_pos||: with σ from ``scan_pair_sigma_mm`` this is the measured scatter
+    between two captures at one setpoint, scaled to the residual at hand.
+    """
     if not np.isfinite(noise_mm) or noise_mm <= 0:
         return 0.0
     r_pos = ev.r.reshape(-1, 6)[:, :3]
     return 2.0 * np.sqrt(2.0) * noise_mm * float(np.linalg.norm(r_pos))
+
+
+def scan_pair_sigma_mm(ratios) -> float:
+    """The per-axis sample noise σ that, in :func:`noise_floor_mm2`, reproduces the measured scatter of D
+    between two captures at one setpoint: RMS of ΔDᵢ/||r_pos,i|| over the job's pairs, divided by 2·√2
+    (nan with no pair). Unlike the split of one scan into halves, two captures have their holes,
+    flanks and outliers in different places, so this sees what they do to D (about 2.5× the split's
+    floor on the sim and the cable nets: docs/BENCHMARKS.md, solver3)."""
+    v = np.asarray(list(ratios), float)
+    v = v[np.isfinite(v)]
+    if not len(v):
+        return float("nan")
+    return float(np.sqrt(np.mean(v * v)) / (2.0 * np.sqrt(2.0)))
 
 
 class PlanInterrupted(MannequinError):
@@ -294,7 +312,10 @@ class ResidualSolver(Solver):
         # pressure below it makes the same shape, so steps stay at or above it (and its column stays live).
         self.floor_kpa = self.lo.copy()
         self.trust_kpa = 0.5 * float(np.max(self.hi - self.lo))
-        self.noise_mm = float("nan")
+        self.noise_mm = float("nan")  # per-axis sample noise from the split of each scan (region medians)
+        # per actuation with a second capture: (D of the second − D of the first) / ||r_pos|| (the scatter
+        # of D between two captures at one setpoint; scan_pair_sigma_mm makes it the floor's σ)
+        self._pair_ratio: dict[int, float] = {}
         self.predicted: list[dict] = []  # per actuation after a plan: predicted vs measured gain
         self.model_solves = 0
         self.model_s = 0.0
@@ -333,11 +354,47 @@ class ResidualSolver(Solver):
                                                float("nan"), float("nan"), hit, "lsq"))
         self._accept(rec, ev)
 
-    def _noise(self, obs: Observation) -> None:
+    def _noise(self, rec: Record) -> None:
+        """Take a new actuation's noise: the split-scan σ (running median), and the scatter of D between
+        its two captures where the plant gave a second one."""
+        obs = rec.obs
         if np.isfinite(obs.noise_mm):
             # the running median over scans: robust to one odd scan
             seen = [h.obs.noise_mm for h in self.history if np.isfinite(h.obs.noise_mm)]
             self.noise_mm = float(np.median(seen)) if seen else obs.noise_mm
+        if obs.repeat_points_m is not None:
+            first = self.objective.evaluate(obs.points_m, obs.normals, self.pose.pose)
+            second = self.objective.evaluate(obs.repeat_points_m, obs.repeat_normals, self.pose.pose)
+            norm = float(np.linalg.norm(first.r.reshape(-1, 6)[:, :3]))
+            if norm > 0:
+                self._pair_ratio[rec.actuation] = (second.D - first.D) / norm
+
+    @property
+    def scan_noise_mm(self) -> float:
+        """σ of the scatter between two captures at one setpoint over this job (nan before the first pair)."""
+        return scan_pair_sigma_mm(self._pair_ratio.values())
+
+    def _floor(self, ev: Evaluation) -> float:
+        """The noise floor of D at ``ev`` by the split-scan σ (``lm``; the model solver measures it)."""
+        return noise_floor_mm2(ev, self.noise_mm)
+
+    def _value(self, rec: Record, xi: np.ndarray | None = None) -> float:
+        """D of an actuation as the solver judges it: its scan's at pose ξ (default: the current)."""
+        pose = self.pose.pose if xi is None else self.params.matrix(xi)
+        return self.objective.evaluate(rec.obs.points_m, rec.obs.normals, pose).D
+
+    def _base_value(self, ev: Evaluation) -> float:
+        """The base's ``_value`` (``ev``: its evaluation at the current pose)."""
+        return ev.D
+
+    def _better(self, rec: Record, ev: Evaluation, xi: np.ndarray | None = None) -> bool:
+        """Is a new actuation better than the base (``lm``: any lower D)?"""
+        return self._value(rec, xi) < self._value(self.base)
+
+    def _needed_gain(self, ev: Evaluation) -> tuple[float, str]:
+        """The predicted gain a step must exceed to be taken, and what it is (``lm``: the noise floor)."""
+        floor = self._floor(ev)
+        return floor, f"the noise floor {floor:.3g} mm²"
 
     def _r(self, rec: Record) -> np.ndarray:
         return self.objective.evaluate(rec.obs.points_m, rec.obs.normals, self.pose.pose).r
@@ -386,9 +443,9 @@ class ResidualSolver(Solver):
     STALL_STEPS = 3
 
     def _should_stop(self, pred: float, ev: Evaluation, da: np.ndarray) -> str:
-        floor = noise_floor_mm2(ev, self.noise_mm)
-        if pred <= floor:
-            return f"predicted gain {pred:.3g} mm² below the noise floor {floor:.3g} mm²"
+        need, what = self._needed_gain(ev)
+        if pred <= need:
+            return f"predicted gain {pred:.3g} mm² below {what}"
         stall = self._stall_reason(ev)
         if stall:
             return stall
@@ -398,10 +455,10 @@ class ResidualSolver(Solver):
 
     def _stall_reason(self, ev: Evaluation) -> str:
         """Why the last STALL_STEPS steps count as a stall (together no gain above the noise floor), or ''."""
-        n, floor = self.STALL_STEPS, noise_floor_mm2(ev, self.noise_mm)
+        n, floor = self.STALL_STEPS, self._floor(ev)
         if len(self.predicted) - self.stall_from < n:
             return ""
-        gained = self.predicted[-n]["base_D_before_mm2"] - ev.D
+        gained = self.predicted[-n]["base_D_before_mm2"] - self._base_value(ev)
         if gained > floor:
             return ""
         return (f"the last {n} steps gained {gained:.3g} mm² together, not above the noise floor "
@@ -414,11 +471,11 @@ class ResidualSolver(Solver):
     CLEAR_GAIN_FLOORS = 5.0
 
     def _clear_gain(self, pred: float, ev: Evaluation) -> bool:
-        return pred > self.CLEAR_GAIN_FLOORS * noise_floor_mm2(ev, self.noise_mm)
+        return pred > self.CLEAR_GAIN_FLOORS * self._floor(ev)
 
     def _repeat_reason(self, pred: float, ev: Evaluation) -> str:
         return (f"the step leads back to a point already measured (predicted gain {pred:.3g} mm², the noise floor "
-                f"{noise_floor_mm2(ev, self.noise_mm):.3g} mm²)")
+                f"{self._floor(ev):.3g} mm²)")
 
     def _measured_before(self, a: np.ndarray) -> bool:
         return any(float(np.max(np.abs(h.a_kpa - a))) <= self.REPEAT_KPA for h in self.history)
@@ -437,22 +494,27 @@ class ResidualSolver(Solver):
         self.stall_from = len(self.predicted)
 
     def _note_prediction(self, rec: Record, pred: float, d_before: float) -> None:
+        """Keep predicted against measured gain (``d_before``: the base's ``_value`` before the step; the
+        trial's ``_value``, as acceptance judges it)."""
         rec = next((h for h in reversed(self.history) if h.actuation == rec.actuation), rec)  # as re-read at its pose
         self.predicted.append({"actuation": rec.actuation, "predicted_gain_mm2": float(pred),
-                               "measured_gain_mm2": float(d_before - rec.D), "base_D_before_mm2": float(d_before),
-                               "noise_floor_mm2": float(noise_floor_mm2(self.base_eval, self.noise_mm))})
+                               "measured_gain_mm2": float(d_before - self._value(rec)),
+                               "base_D_before_mm2": float(d_before),
+                               "noise_floor_mm2": float(self._floor(self.base_eval))})
 
     def _take(self, rec: Record, pred: float):
-        """Fit the trial's pose, keep it if D fell, adapt the trust region by actual / predicted gain."""
-        d_base = self.base_eval.D
+        """Fit the trial's pose, keep it if it is measured better (``_better``), adapt the trust region by
+        actual / predicted gain."""
+        d_base = self._value(self.base)
         xi_t, ev_t = self._fit(rec.obs, self.xi)
-        rho = (d_base - ev_t.D) / pred if pred > 0 else -1.0
+        rho = (d_base - self._value(rec, xi_t)) / pred if pred > 0 else -1.0
         step = float(np.max(np.abs(rec.a_kpa - self.base.a_kpa)))
-        if ev_t.D < d_base:
+        accepted = self._better(rec, self.base_eval, xi_t)
+        if accepted:
             self._set_pose(xi_t, rec, ev_t)
         else:
             self._at_pose(rec, xi_t, ev_t)
-        if ev_t.D >= d_base:  # rejected: halve around the failed step
+        if not accepted:  # rejected: halve around the failed step
             self.trust_kpa = max(0.5 * step, self.options.min_step_kpa)
         elif rho < 0.25:  # accepted but poorly predicted: the Jacobian is refitted; keep the step's size
             self.trust_kpa = max(step, self.options.min_step_kpa)
@@ -461,12 +523,13 @@ class ResidualSolver(Solver):
         return ev_t
 
     def _tie_mm2(self, ev: Evaluation) -> float:
-        return max(super()._tie_mm2(ev), noise_floor_mm2(ev, self.noise_mm))
+        return max(super()._tie_mm2(ev), self._floor(ev))
 
     def result(self):
         res = super().result()
-        res.extra = {"noise_mm": self.noise_mm, "model_solves": self.model_solves, "model_s": self.model_s,
-                     "predicted": list(self.predicted)}
+        res.extra = {"noise_mm": self.noise_mm, "scan_noise_mm": self.scan_noise_mm,
+                     "noise_floor_mm2": self._floor(res.evaluation), "model_solves": self.model_solves,
+                     "model_s": self.model_s, "predicted": list(self.predicted)}
         return res
 
     def _region_median_mm(self, move_mm: np.ndarray) -> float:
@@ -517,12 +580,12 @@ class ResidualSolver(Solver):
                     break
                 a[i] += h
                 rec = yield from self._measure(self._inside(a), "probe")
-                self._noise(rec.obs)
+                self._noise(rec)
                 r_b, r_p = self._r(base), self._r(rec)
                 self.jac[:, i] = (r_p - r_b) / h
                 self._probe_norm[i] = max(self._probe_norm[i], float(np.linalg.norm(self.jac[:, i])))
                 xi, ev = self._fit(rec.obs)
-                as_good = climb_worse or ev.D <= self.base_eval.D + noise_floor_mm2(self.base_eval, self.noise_mm)
+                as_good = climb_worse or self._value(rec, xi) <= self._value(self.base) + self._floor(self.base_eval)
                 # the flat range of pre-tension starts at the chamber's lower limit: only a chamber not
                 # above the top of its known flat range climbs (a flat probe from higher up shows a rig
                 # that does not answer there, not a plateau to walk through)
@@ -534,7 +597,7 @@ class ResidualSolver(Solver):
                     self._set_pose(xi, rec, ev)
                     continue
                 if chambers is not None:  # a re-probe that found a better shape keeps it
-                    if ev.D < self.base_eval.D:
+                    if self._better(rec, self.base_eval, xi):
                         self._set_pose(xi, rec, ev)
                     else:
                         self._at_pose(rec, xi, ev)
@@ -551,7 +614,7 @@ class LmSolver(ResidualSolver):
         self._setup_pose(self.base)
         xi, ev = self._fit(self.base.obs)
         self._set_pose(xi, self.base, ev)
-        self._noise(self.base.obs)
+        self._noise(self.base)
         yield from self._probe()
         reprobed: set[int] = set()
         while True:
@@ -579,9 +642,9 @@ class LmSolver(ResidualSolver):
                 reprobed.update(stale)
                 yield from self._probe(stale)
                 continue
-            d_before = ev.D
+            d_before = self._value(self.base)
             rec = yield from self._measure(self._inside(self.base.a_kpa + da), "lm")
-            self._noise(rec.obs)
+            self._noise(rec)
             self._take(rec, pred)
             self._note_prediction(rec, pred, d_before)
             self._secant_from_history()
@@ -608,6 +671,17 @@ class ModelSolver(ResidualSolver):
        A step that promised a clear gain and made things worse, a stall, or a step back to a measured
        point re-measures J by probes from the base (once per base). Those actuations are counted
        (``check_actuations``).
+    4. Before the job may end anywhere else, the starting pressures are measured (``_rest_is_better``;
+       the last actuation of a budget goes there if they were not): measured clearly better, they become
+       the base and the job goes on. A best resting on one actuation with another setpoint within the
+       noise of it is measured again (``_confirm``). The result is the setpoint with the lowest mean D
+       over all its captures (``_best_measured``), the reason says which and why.
+
+    Noise: the floor of every rule is the scatter of D between the two captures the plant gives of each
+    actuation (``scan_pair_sigma_mm``), never below the split-scan floor (which ``lm`` uses); a setpoint's
+    D is the mean over its captures; a step is taken only if it beats the base by more than one standard
+    deviation of their difference (``_tie``), and only planned if it predicts a gain a measurement could
+    confirm (``CONFIRM_Z``).
     """
 
     name = "model"
@@ -640,15 +714,159 @@ class ModelSolver(ResidualSolver):
         self.planning: list[dict] = []  # per actuation: the model's solves and seconds spent before it
         self._m_base: Record | None = None  # where the model's Jacobian ``_m_jac`` was last taken
         self._m_jac: np.ndarray | None = None
+        self._choice = ""  # what the result is and why (``_best_measured``)
 
     def _sync_counts(self) -> None:
         self.model_solves, self.model_s = self.model.solves, self.model.compute_s
 
+    # ---- noise from the scatter between captures, and the result (see the class) ---------------------
+    def _floor(self, ev: Evaluation) -> float:
+        """The noise floor of D at ``ev``: from the scatter between two captures at one setpoint where the
+        plant gives them, never below the split-scan floor."""
+        sigmas = [x for x in (self.noise_mm, self.scan_noise_mm) if np.isfinite(x)]
+        return noise_floor_mm2(ev, max(sigmas)) if sigmas else 0.0
+
+    def _captures_D(self, rec: Record, pose: np.ndarray) -> list[float]:
+        """D of each capture of one actuation (the scan, and its repeat if any) under ``pose``."""
+        obs = rec.obs
+        out = [self.objective.evaluate(obs.points_m, obs.normals, pose).D]
+        if obs.repeat_points_m is not None:
+            out.append(self.objective.evaluate(obs.repeat_points_m, obs.repeat_normals, pose).D)
+        return out
+
+    def _setpoints(self, pose: np.ndarray | None = None) -> list[dict]:
+        """The measured setpoints (actuations within REPEAT_KPA of each other are one): their records, the
+        mean D over all their captures under ``pose`` (default: the current one) and how many captures."""
+        pose = self.pose.pose if pose is None else pose
+        groups: list[dict] = []
+        for rec in self.history:
+            g = next((g for g in groups if float(np.max(np.abs(g["a_kpa"] - rec.a_kpa))) <= self.REPEAT_KPA), None)
+            if g is None:
+                g = {"a_kpa": rec.a_kpa, "records": [], "D": []}
+                groups.append(g)
+            g["records"].append(rec)
+            g["D"].extend(self._captures_D(rec, pose))
+        for g in groups:
+            g["mean_D"], g["captures"] = float(np.mean(g["D"])), len(g["D"])
+        return groups
+
+    def _value(self, rec: Record, xi: np.ndarray | None = None) -> float:
+        """D of a measured setpoint as the solver judges it: the mean over every capture taken at it
+        (each actuation's scan and its repeat, and any re-measurement), at pose ξ (default: the current)."""
+        pose = self.pose.pose if xi is None else self.params.matrix(xi)
+        d = [x for h in self.history if float(np.max(np.abs(h.a_kpa - rec.a_kpa))) <= self.REPEAT_KPA
+             for x in self._captures_D(h, pose)]
+        return float(np.mean(d)) if d else float(np.mean(self._captures_D(rec, pose)))
+
+    def _base_value(self, ev: Evaluation) -> float:
+        return self._value(self.base)
+
+    def _tie(self, ev: Evaluation, n_a: int, n_b: int) -> float:
+        """Two means of D over n_a and n_b captures within this of each other are a tie: one standard
+        deviation of their difference by the measured scatter (the floor is that of one capture each)."""
+        return self._floor(ev) * float(np.sqrt((1.0 / max(n_a, 1) + 1.0 / max(n_b, 1)) / 2.0))
+
+    def _better(self, rec: Record, ev: Evaluation, xi: np.ndarray | None = None) -> bool:
+        """Is a new actuation measured clearly better than the base (its captures' mean D below the base's
+        by more than the tie)? A step within the noise of the base shows nothing and is not taken."""
+        v_new, v_base = self._value(rec, xi), self._value(self.base)
+        return v_new < v_base - self._tie(ev, self._captures_at(rec.a_kpa), self._captures_at(self.base.a_kpa))
+
+    def _captures_at(self, a) -> int:
+        """How many captures the history holds at setpoint ``a`` (within REPEAT_KPA)."""
+        return sum(1 + (h.obs.repeat_points_m is not None) for h in self.history
+                   if float(np.max(np.abs(h.a_kpa - a))) <= self.REPEAT_KPA)
+
+    # A step is worth an actuation only if the gain it predicts could be confirmed by measuring it: above
+    # the tie (``_tie``) by this many of its standard deviations (one-sided 95 %).
+    CONFIRM_Z = 1.645
+
+    def _needed_gain(self, ev: Evaluation) -> tuple[float, str]:
+        """The smallest predicted gain a new actuation could confirm against the base (see CONFIRM_Z)."""
+        new = 2 if self._pair_ratio else 1
+        need = (1.0 + self.CONFIRM_Z) * self._tie(ev, new, self._captures_at(self.base.a_kpa))
+        return need, (f"what a measurement could confirm ({need:.3g} mm²; the noise floor {self._floor(ev):.3g} "
+                      "mm², from the scatter between captures)")
+
+    def _best_measured(self) -> tuple[Record, Evaluation]:
+        """The best *measured* setpoint: the lowest mean D over all the captures taken at it (the scan
+        and its repeat of every actuation there). Not the accepted point: a stop or the budget can cut a
+        solver off with a better point not taken up, and a point measured again may have lost its lead.
+        Setpoints within the measured noise of it (``_tie``) are named in ``_choice``, with how often each
+        was measured (the model solver re-measures a best that rests on one actuation: ``_confirm``)."""
+        groups = self._setpoints()
+        pick = min(groups, key=lambda g: g["mean_D"])
+        ev_pick = self._evaluate(pick["records"][-1])
+        tied = [g for g in groups if g is not pick
+                and g["mean_D"] - pick["mean_D"] <= self._tie(ev_pick, g["captures"], pick["captures"])]
+        at = lambda g: np.round(g["a_kpa"], 2).tolist()  # noqa: E731
+        looks = lambda g: f"{len(g['records'])} actuation{'s' * (len(g['records']) > 1)}"  # noqa: E731
+        why = f"the lowest mean D measured ({pick['mean_D']:.5g} mm² over {pick['captures']} captures, {looks(pick)})"
+        if tied:
+            why += ("; within the measured noise of it: " + ", ".join(
+                f"{at(g)} kPa ({g['mean_D']:.5g} mm², {looks(g)})" for g in tied) + "; the lowest mean kept")
+        rest = next((g for g in groups if float(np.max(np.abs(g["a_kpa"] - self.a0))) <= self.REPEAT_KPA), None)
+        rest_note = ("; the starting pressures were not measured" if rest is None else
+                     f"; the starting pressures measured {rest['mean_D']:.5g} mm² over {rest['captures']} captures")
+        self._choice = f"result at {at(pick)} kPa: {why}{'' if rest is pick else rest_note}"
+        rec = pick["records"][-1]
+        return rec, self._evaluate(rec)
+
+
+
     def _measure(self, a_kpa, kind, before_evaluation=None):
+        """Generator: ``Solver._measure``, counting the model's work before it; the last actuation of a
+        budget goes to the starting pressures if they were not measured yet (then the budget ends the job)."""
         self._sync_counts()
         self.planning.append({"actuation": len(self.history) + 1, "model_solves": self.model_solves,
                               "model_s": self.model_s})
+        budget = self.options.max_actuations
+        if budget and len(self.history) == budget - 1 and not self._measured_before(self.a0) \
+                and float(np.max(np.abs(np.asarray(a_kpa) - self.a0))) > self.REPEAT_KPA:
+            rec = yield from super()._measure(self.a0, "rest")
+            self._noise(rec)
+            self._at_pose(rec, *self._fit(rec.obs))
+            raise BudgetUsed
         return (yield from super()._measure(a_kpa, kind, before_evaluation))
+
+    def _rest_is_better(self):
+        """Generator → bool: before the job may end, the starting pressures (rest, or where the rig began)
+        are measured unless they were; if they are measured clearly better than the base (``_better``),
+        they become the base and the job goes on from there (True)."""
+        if self._measured_before(self.a0):
+            return False
+        n = len(self.history)
+        rec = yield from self._measure(self.a0, "rest")
+        self.check_actuations += len(self.history) - n
+        self._noise(rec)
+        xi, ev = self._fit(rec.obs)
+        if self._better(rec, self.base_eval, xi):
+            self._set_pose(xi, rec, ev)
+            self.stall_from = len(self.predicted)
+            return True
+        self._at_pose(rec, xi, ev)
+        return False
+
+    # Re-measurements of a best that rests on one actuation, at most, before the job ends.
+    CONFIRMS = 2
+
+    def _confirm(self):
+        """Generator: while the lowest measured setpoint rests on one actuation and another lies within the
+        measured noise of it, measure it once more (up to CONFIRMS times): a result is not one lucky scan
+        (``_best_measured`` then takes the lowest mean)."""
+        for _ in range(self.CONFIRMS):
+            groups = sorted(self._setpoints(), key=lambda g: g["mean_D"])
+            if len(groups) < 2:
+                return
+            best, second = groups[0], groups[1]
+            if len(best["records"]) > 1 or \
+                    second["mean_D"] - best["mean_D"] > self._tie(self.base_eval, best["captures"], second["captures"]):
+                return
+            n = len(self.history)
+            rec = yield from self._measure(best["a_kpa"].copy(), "confirm")
+            self.check_actuations += len(self.history) - n
+            self._noise(rec)
+            self._at_pose(rec, *self._fit(rec.obs))
 
     def _borne_out(self, base: Record) -> bool:
         """Does the scan of the base bear out the model's prediction of it (within MATCH_SIGMAS σ)?"""
@@ -751,9 +969,9 @@ class ModelSolver(ResidualSolver):
         a = base.a_kpa.copy()
         a[chambers] += self.options.probe_kpa
         rec = yield from self._measure(self._inside(a), "look")
-        self._noise(rec.obs)
+        self._noise(rec)
         xi, ev = self._fit(rec.obs)
-        if ev.D < self.base_eval.D:
+        if self._better(rec, self.base_eval, xi):
             self._set_pose(xi, rec, ev)
         else:
             self._at_pose(rec, xi, ev)
@@ -785,7 +1003,7 @@ class ModelSolver(ResidualSolver):
         self.xi = xi_plan
         self.pose.pose = self.params.matrix(self.xi)
         rec = yield from self._measure(self._inside(a_plan), "plan")
-        self._noise(rec.obs)
+        self._noise(rec)
         xi, ev = self._fit(rec.obs, self.xi)
         self._set_pose(xi, rec, ev)
         self.steps = 1
@@ -833,6 +1051,9 @@ class ModelSolver(ResidualSolver):
             if why:
                 unseen = self._unseen()
                 if not unseen:
+                    if (yield from self._rest_is_better()):
+                        continue  # the starting pressures beat where the model led: go on from there
+                    yield from self._confirm()
                     self.reason = why
                     return
                 n = len(self.history)
@@ -847,9 +1068,9 @@ class ModelSolver(ResidualSolver):
                 self.stall_from = len(self.predicted)  # steps on the measured slope count afresh
                 continue
             self.steps += 1
-            d_before = self.base_eval.D
+            d_before = self._value(self.base)
             rec = yield from self._measure(self._inside(base.a_kpa + da), "replan")
-            self._noise(rec.obs)
+            self._noise(rec)
             self._take(rec, pred)
             self._note_prediction(rec, pred, d_before)
             self._carry()  # J at the new base before the measured pairs correct it
@@ -877,6 +1098,7 @@ class ModelSolver(ResidualSolver):
 
     def result(self):
         res = super().result()
+        res.reason = f"{res.reason}; {self._choice}" if res.reason else self._choice
         res.extra.update({"check_actuations": self.check_actuations, "model_match": list(self.match),
-                          "planning": list(self.planning)})
+                          "planning": list(self.planning), "result_note": self._choice})
         return res

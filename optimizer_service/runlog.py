@@ -136,6 +136,8 @@ class RunFolder:
             "pressure_kpa": _floats(rec.obs.pressure_kpa), "points_m": _floats(rec.obs.points_m),
             "normals": _floats(rec.obs.normals),
             "noise_mm": float(rec.obs.noise_mm) if np.isfinite(rec.obs.noise_mm) else None,
+            "repeat_points_m": None if rec.obs.repeat_points_m is None else _floats(rec.obs.repeat_points_m),
+            "repeat_normals": None if rec.obs.repeat_normals is None else _floats(rec.obs.repeat_normals),
             "D": float(rec.D), "mean_err_mm": float(rec.mean_err_mm),
             "max_err_mm": float(rec.max_err_mm), "pose": _floats(rec.pose),
             "stamp_ns": now_ns()}, allow_nan=False)
@@ -240,9 +242,11 @@ class RunFolder:
                 continue
             try:
                 d = json.loads(line)
+                repeat = [None if d.get(f) is None else np.asarray(d[f], np.float64)
+                          for f in ("repeat_points_m", "repeat_normals")]
                 obs = Observation(np.asarray(d["points_m"], np.float64), np.asarray(d["normals"], np.float64),
                                   np.asarray(d["pressure_kpa"], np.float64),
-                                  float("nan") if d.get("noise_mm") is None else float(d["noise_mm"]))
+                                  float("nan") if d.get("noise_mm") is None else float(d["noise_mm"]), *repeat)
                 out.append(LoggedActuation(int(d["actuation"]), int(d["step"]), str(d["kind"]),
                                            np.asarray(d["a_kpa"], np.float64), obs, float(d["D"]),
                                            float(d["mean_err_mm"]), float(d["max_err_mm"])))

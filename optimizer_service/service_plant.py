@@ -81,6 +81,7 @@ class ServicePlant(Plant):
         self.should_stop = should_stop or (lambda: False)
         self.sampler = sampler or Sampler(rig.roi)
         self._regions: np.ndarray | None = None  # (n samples, k) membership, for the shape-settled test
+        self._agreed: msg.CloudFrame | None = None  # the capture the settled scan agreed with (a repeat)
         self._state: msg.BridgeState | None = None
         self._fault_seen: msg.BridgeState | None = None  # the first faulted state since the last command
         self._state_cond = threading.Condition()
@@ -245,7 +246,9 @@ class ServicePlant(Plant):
                 state = self._wait_state(
                     lambda s: s.stamp_ns >= t_cmd and s.settled and np.allclose(s.setpoint_kpa, a_kpa, atol=1e-6),
                     self.cfg.settle_timeout_s, f"the bridge to settle {at}", changes)
+                self._agreed = None
                 frame = self._settled_scan(state.stamp_ns)
+                again = self._agreed
                 if self.bridge_changes != changes:
                     raise _BridgeChanged()
                 seen = self._take_fault()
@@ -275,7 +278,10 @@ class ServicePlant(Plant):
             measured = np.asarray((self._state or state).measured_kpa, np.float64)
             return Measurement(points_m=np.asarray(frame.points_np(), np.float64),
                                normals=None if frame.normals is None else np.asarray(frame.normals_np(), np.float64),
-                               pressure_kpa=measured, setpoint_kpa=a_kpa.copy())
+                               pressure_kpa=measured, setpoint_kpa=a_kpa.copy(),
+                               repeat_points_m=None if again is None else np.asarray(again.points_np(), np.float64),
+                               repeat_normals=None if again is None or again.normals is None
+                               else np.asarray(again.normals_np(), np.float64))
 
     def _command_through_faults(self, a_kpa: np.ndarray, recovering: bool, changes: int, at: str) -> None:
         """Command ``a_kpa`` (again, after a bridge change); a refusal because the bridge is in a fault that
@@ -405,17 +411,23 @@ class ServicePlant(Plant):
                 time.sleep(0.5)  # the scanner is absent: poll its presence at a modest rate
 
     def _settled_scan(self, after_ns: int) -> msg.CloudFrame:
-        """Capture until two consecutive scans' samples agree within ``shape_tol_mm`` (or time out)."""
+        """Capture until two consecutive scans' samples agree within ``shape_tol_mm`` (or time out).
+
+        Returns the last capture; the one before it that it agreed with is kept in ``_agreed`` (two
+        captures of the settled skin, whose scatter is the scan noise), None when the shape did not settle.
+        """
+        self._agreed = None
         deadline = time.monotonic() + self.cfg.shape_timeout_s
         frame = self.capture(after_ns)
         prev = self._samples(frame)
         while time.monotonic() < deadline:
             nxt = self.capture(frame.stamp_ns + int(self.cfg.shape_interval_s * 1e9))
             cur = self._samples(nxt)
-            frame = nxt
+            before, frame = frame, nxt
             if prev is not None and cur is not None:
                 change_mm = self._shape_change_mm(prev, cur)
                 if change_mm <= self.cfg.shape_tol_mm:
+                    self._agreed = before
                     return frame
             prev = cur
         self.on_wait(f"shape did not settle within {self.cfg.shape_timeout_s:g} s: using the last scan")

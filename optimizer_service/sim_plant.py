@@ -20,6 +20,10 @@ import numpy as np
 from optimizer_service.plant import Measurement, Plant, PlantError
 from shared.config import RigConfig
 
+# The second capture of an actuation draws its noise from frame REPEAT_FRAME + n (the first from frame n):
+# another draw of the scanner's noise, holes and outliers at the same settled skin.
+REPEAT_FRAME = 1 << 20
+
 
 class SimPlant(Plant):
     """In-process simulated rig. ``nodes`` overrides the skin resolution (coarse meshes for tests);
@@ -80,9 +84,15 @@ class SimPlant(Plant):
         # Skin in front of the core; rays beside the skin patch see the core, as on the rig.
         verts = np.vstack((v, self._core_v))
         tris = np.vstack((t, self._core_t + len(v)))
-        raw = self.scanner.scan(verts, tris, frame=self.actuations)
-        cloud = self._process(raw, self._scanner_cfg, seed=self.seed + self.actuations)
+        cloud = self._capture(verts, tris, self.actuations)
+        # a second capture of the same settled skin, as the rig's settling check ends with two that agree
+        again = self._capture(verts, tris, REPEAT_FRAME + self.actuations)
+        return Measurement(points_m=cloud.points, normals=cloud.normals, pressure_kpa=a_kpa.copy(),
+                           setpoint_kpa=a_kpa.copy(), repeat_points_m=again.points, repeat_normals=again.normals)
+
+    def _capture(self, verts: np.ndarray, tris: np.ndarray, frame: int):
+        raw = self.scanner.scan(verts, tris, frame=frame)
+        cloud = self._process(raw, self._scanner_cfg, seed=self.seed + frame)
         if cloud.frame_id != "mannequin":
             raise PlantError("scanner processing left the cloud in the scanner frame (apply_extrinsic is off)")
-        return Measurement(points_m=cloud.points, normals=cloud.normals, pressure_kpa=a_kpa.copy(),
-                           setpoint_kpa=a_kpa.copy())
+        return cloud

@@ -84,6 +84,9 @@ class Observation:
     normals: np.ndarray
     pressure_kpa: np.ndarray
     noise_mm: float = float("nan")  # per-axis noise of the samples, from two halves of the scan (see observe)
+    # the samples (and normals) of a second capture at the same setpoint (see observe), or None
+    repeat_points_m: np.ndarray | None = None
+    repeat_normals: np.ndarray | None = None
 
 
 @dataclass(frozen=True)
@@ -102,8 +105,8 @@ class Record:
     pose: np.ndarray
 
 
-class _Budget(Exception):
-    pass
+class BudgetUsed(Exception):
+    """The actuation budget is spent: raised inside a step machine, it ends the solve (see ``_advance``)."""
 
 
 def pinv_guarded(jac: np.ndarray, cond_max: float) -> np.ndarray:
@@ -188,7 +191,7 @@ class Solver:
             self._pending = next(self._gen) if obs is None else self._gen.send(obs)
         except StopIteration:
             self._pending, self.done = None, True
-        except _Budget:
+        except BudgetUsed:
             self._pending, self.done = None, True
             self.reason = self.reason or f"actuation budget of {self.options.max_actuations} used"
 
@@ -202,7 +205,7 @@ class Solver:
         if np.any(a < self.lo) or np.any(a > self.hi) or not np.all(np.isfinite(a)):
             raise LimitError(f"solver {self.name} produced a trial outside the limits: {a.tolist()}")
         if self.options.max_actuations and len(self.history) >= self.options.max_actuations:
-            raise _Budget
+            raise BudgetUsed
         obs = yield Trial(a.copy(), kind, self.steps)
         if before_evaluation is not None:
             before_evaluation(obs)
@@ -541,11 +544,21 @@ def observe(sampler: Sampler, measurement, noise: bool = True) -> Observation:
 
     The noise of the samples is measured, not assumed: the scan's points are split at random (seeded)
     into two halves, each half is sampled on its own, and the spread of the differences (robust: MAD)
-    gives the per-axis noise of a sample from the whole scan (each half has twice its variance).
+    gives the per-axis noise of a sample from the whole scan (each half has twice its variance). That
+    split shares the scan's holes and flanks, so it cannot see them; a second capture at the same
+    setpoint (``measurement.repeat_points_m``) is sampled too, and the solvers take the scatter of D
+    between the two captures as the noise of their stop and acceptance rules.
     """
     pts = np.asarray(measurement.points_m, np.float64)
     s = sampler.sample(pts, measurement.normals)
     sigma = float("nan")
+    again = None
+    repeat = getattr(measurement, "repeat_points_m", None)
+    if noise and repeat is not None:
+        try:
+            again = sampler.sample(np.asarray(repeat, np.float64), getattr(measurement, "repeat_normals", None))
+        except MannequinError:
+            again = None  # a capture too thin to sample: no scatter from this actuation
     if noise:
         half = np.random.default_rng(12345).random(len(pts)) < 0.5
         try:
@@ -556,7 +569,8 @@ def observe(sampler: Sampler, measurement, noise: bool = True) -> Observation:
                 sigma = float(1.4826 * np.median(np.abs(diff - np.median(diff))) / 2.0)
         except MannequinError:
             pass  # too few points for halves: the noise stays unknown (nan), solvers then use no floor
-    return Observation(s.points_m, s.normals, np.asarray(measurement.pressure_kpa, np.float64), sigma)
+    return Observation(s.points_m, s.normals, np.asarray(measurement.pressure_kpa, np.float64), sigma,
+                       None if again is None else again.points_m, None if again is None else again.normals)
 
 
 def run(solver: Solver, plant: Plant, sampler: Sampler, on_record: Callable[[Record], None] | None = None,

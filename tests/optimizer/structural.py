@@ -26,6 +26,7 @@ import numpy as np
 
 from optimizer_service.model import SkinPredictor
 from optimizer_service.plant import Measurement, Plant
+from optimizer_service.sim_plant import REPEAT_FRAME
 from shared.config import RigConfig
 
 SAG_WIDTH_UV = 0.25  # the sag's Gaussian width in (u, v)
@@ -106,9 +107,10 @@ class StructuralPlant(Plant):
         state = self.skin.solve(a_kpa)
         verts = np.vstack((state.nodes_m, self.core_v))
         tris = np.vstack((state.triangles, self.core_t + len(state.nodes_m)))
-        raw = self.scanner.scan(verts, tris, frame=self.actuations)
-        cloud = self.process(raw, self.scanner_cfg, seed=self.seed + self.actuations)
-        return Measurement(points_m=cloud.points, normals=None, pressure_kpa=a_kpa.copy(), setpoint_kpa=a_kpa.copy())
+        cloud, again = (self.process(self.scanner.scan(verts, tris, frame=f), self.scanner_cfg, seed=self.seed + f)
+                        for f in (self.actuations, REPEAT_FRAME + self.actuations))  # two captures, as SimPlant
+        return Measurement(points_m=cloud.points, normals=None, pressure_kpa=a_kpa.copy(), setpoint_kpa=a_kpa.copy(),
+                           repeat_points_m=again.points)
 
 
 def structural_truth(rig: RigConfig, warp: Warp) -> SkinPredictor:

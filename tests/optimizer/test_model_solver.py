@@ -141,16 +141,13 @@ def test_a_rig_wired_in_another_order_is_solved_to_its_setpoint(name):
     assert res.actuations < 30, res.reason
 
 
-def test_on_a_plant_that_is_its_model_a_body_is_done_in_four_actuations():
+def test_on_a_plant_that_is_its_model_a_body_is_done_in_three_actuations():
     """Plant = model (the sim with the e2e rig's 600-node skin and the rig's camera; the demo's body dev_02 in
-    its given frame): the plan, corrected re-plans and one look at the chamber the plan leaves at zero.
-    Before: 14 actuations (the budget) — the model was judged wrong by the rms of its mismatch, which a
-    few samples in the scan's holes put at 0.4–0.9 mm (its region medians: 0.05 mm), so the solver
-    probed every chamber and stepped on noise; and a look at the belly walked through the flat range
-    below the model's own opening pressure (two actuations for one look). Now 4: the second re-plan
-    predicts 45 mm², above the split-scan noise floor (15 mm²) though within the scatter of D between
-    two scans at one pressure (std 30 mm² a scan), so it is taken (the noise floor: docs/BENCHMARKS.md,
-    solver3)."""
+    its given frame): the plan, one look at the chamber the plan leaves at zero, and the starting pressures.
+    Before solver3: 14 actuations (the budget); before this branch: 4 (plan, re-plan, look, re-plan),
+    the re-plans predicting 41–45 mm², above the split-scan noise floor (15 mm²) but within the scatter of
+    D between two captures at one pressure (its floor here ~48 mm²), and zero pressure never measured.
+    Now a step must predict a gain a measurement could confirm, and rest is measured before the end."""
     from optimizer_service.sim_plant import SimPlant
     from shared.geometry import bodies_dir, load_mesh
 
@@ -161,10 +158,12 @@ def test_on_a_plant_that_is_its_model_a_body_is_done_in_four_actuations():
                                    max_actuations=MAX_ACTUATIONS)
     res = drive(solver, SimPlant(rig, seed=1), sampler).result
     kinds = [h.kind for h in res.history]
-    assert res.actuations <= 4, ([(h.kind, np.round(h.a_kpa, 2).tolist()) for h in res.history], res.reason)
+    assert res.actuations <= 3, ([(h.kind, np.round(h.a_kpa, 2).tolist()) for h in res.history], res.reason)
     assert "noise floor" in res.reason, res.reason
     # one look, at the belly the plan left at zero, and far enough that the skin answers it
-    assert kinds.count("probe") + kinds.count("look") == 1, kinds
-    assert res.history[-1].a_kpa[3] >= 2 * solver.options.probe_kpa, res.history[-1].a_kpa
-    # the model is right here: the answer stays by the plan
+    looks = [h for h in res.history if h.kind in ("probe", "look")]
+    assert len(looks) == 1, kinds
+    assert looks[0].a_kpa[3] >= 2 * solver.options.probe_kpa, looks[0].a_kpa
+    # the starting pressures were measured, and the model is right here: the answer stays by the plan
+    assert kinds[-1] == "rest" and np.all(res.history[-1].a_kpa == 0.0), kinds
     assert np.abs(res.a_opt_kpa - res.history[0].a_kpa).max() < 0.5, (res.a_opt_kpa, res.history[0].a_kpa)

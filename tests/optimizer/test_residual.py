@@ -169,11 +169,12 @@ def test_model_on_a_plant_that_is_its_model_finishes_in_two_actuations(rigs):
 def test_steps_that_together_gain_less_than_the_noise_floor_stop_the_solver(rigs):
     """Predictions the rig does not bear out: a model that keeps predicting gains above the noise floor
     while three measured steps together gain less (seen on dev_06 with a calibrated model: 20 actuations
-    within 0.08 mm of the first) must not use up the budget."""
+    within 0.08 mm of the first) must not use up the budget. The rule is the residual solvers' own
+    (``ResidualSolver._stall_reason``); on ``lm``, whose floor is the split-scan one set here."""
     from types import SimpleNamespace
 
     model, _, target, _ = rigs
-    solver, _ = setup_solver(model, target, solver="model")
+    solver, _ = setup_solver(model, target, solver="lm")
     solver.noise_mm = 0.1
     ev = SimpleNamespace(D=100.0, r=np.ones(60))  # floor 2·√2·0.1·√30 = 1.55 mm²
     solver.predicted = [{"base_D_before_mm2": d, "predicted_gain_mm2": 5.0} for d in (101.0, 100.5, 100.2)]
