@@ -221,6 +221,7 @@ def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str
     if measured.get("extra"):
         row["model_solves"] = measured["extra"].get("model_solves", 0)
         row["noise_mm"] = measured["extra"].get("noise_mm")
+        row["scan_noise_mm"] = measured["extra"].get("scan_noise_mm")  # σ from the scatter between two captures
     return row
 
 
@@ -448,7 +449,7 @@ def family_table(rows: list[dict], order: list[str]) -> None:
     """One line per solver and target kind over the whole plant family: the issue-24 table."""
     print(f"| targets | solver | cases | median actuations to 1.05× + {ALLOW_MM} mm | reached it | "
           "median to 1.05× | median ratio | worst ratio (case) | median √(D/D best) | worst √(D/D best) | "
-          "median scan noise mm | median rig min | worst rig min |")
+          "median scan noise mm (split / two captures) | median rig min | worst rig min |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     groups = {}
     for r in rows:
@@ -459,13 +460,15 @@ def family_table(rows: list[dict], order: list[str]) -> None:
         to105 = [r["to_1.05"] if r["to_1.05"] is not None else r["budget"] + 1 for r in rs]
         worst = max(rs, key=lambda r: r["ratio"])
         noise = [r["noise_mm"] for r in rs if r.get("noise_mm") is not None]
+        pair = [r["scan_noise_mm"] for r in rs if r.get("scan_noise_mm") is not None and np.isfinite(r["scan_noise_mm"])]
         rd = [r["ratio_D"] for r in rs if r.get("ratio_D") is not None]
         rig_min = [r["hardware_s"] / 60 for r in rs]
         print(f"| {kind} | {solver} | {len(rs)} ({len({r['plant'] for r in rs})} plants) | {np.median(allow):.1f} | "
               f"{sum(_within(r, 1.05) is not None for r in rs)}/{len(rs)} | {np.median(to105):.1f} | "
               f"{np.median([r['ratio'] for r in rs]):.3f} | {worst['ratio']:.3f} ({worst['plant']} {worst['body']}) | "
               f"{_fmt(float(np.median(rd)) if rd else None, '.3f')} | {_fmt(max(rd) if rd else None, '.3f')} | "
-              f"{_fmt(float(np.median(noise)) if noise else None, '.3f')} | {np.median(rig_min):.1f} | "
+              f"{_fmt(float(np.median(noise)) if noise else None, '.3f')} / "
+              f"{_fmt(float(np.median(pair)) if pair else None, '.3f')} | {np.median(rig_min):.1f} | "
               f"{max(rig_min):.1f} |")
 
 
