@@ -51,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--pose-mode", choices=["free", "bounded", "fixed"], default=DEMO_POSE,
                    help="target pose: fixed shows what the chambers do in the target's own frame")
     p.add_argument("--max-actuations", type=count(2, 1000), default=DEMO_ACTUATIONS,
-                   help="actuations of the rig at most (the model solver usually stops after 1-3)")
+                   help="actuations of the rig at most (on this virtual rig the model solver has used 9-10 of them on dev_02)")
     p.add_argument("--max-steps", type=count(1, 1000), default=3, help="descent steps at most")
     p.add_argument("--time-scale", type=number(0.0, 100.0, above=True), default=8.0,
                    help="how much faster than real time the skin settles")
