@@ -67,15 +67,22 @@ class HolesPlant(Plant):
         return Measurement(m.points_m, m.normals, m.pressure_kpa, m.setpoint_kpa, again, m.repeat_normals)
 
 
-def test_the_noise_floor_is_the_measured_scatter_between_two_captures():
-    """The model solver on a rig whose captures differ by holes the split of one scan cannot see: the
-    floor it stops and accepts by is the scatter of D between each actuation's two captures, several
-    times the split-scan floor. Before: the split-scan floor alone (no second capture)."""
+def _model_job(max_actuations: int):
+    """The coarse rig, and a model solver on it towards the model's own shape at TARGET_KPA (fixed pose)."""
     rig = _coarse(load_rig(), 400)
     own = SkinPredictor(rig)
     state = own.skin.solve(TARGET_KPA)
     target = Mesh(state.nodes_m.copy(), state.triangles.astype(np.int32), "inflated")
-    solver, sampler = setup_solver(rig, target, solver="model", predictor=own, pose_mode="fixed", max_actuations=8)
+    solver, sampler = setup_solver(rig, target, solver="model", predictor=own, pose_mode="fixed",
+                                   max_actuations=max_actuations)
+    return rig, solver, sampler
+
+
+def test_the_noise_floor_is_the_measured_scatter_between_two_captures():
+    """The model solver on a rig whose captures differ by holes the split of one scan cannot see: the
+    floor it stops and accepts by is the scatter of D between each actuation's two captures, several
+    times the split-scan floor. Before: the split-scan floor alone (no second capture)."""
+    rig, solver, sampler = _model_job(8)
     res = drive(solver, HolesPlant(rig, seed=1), sampler).result
     pairs = []
     for h in res.history:
@@ -107,11 +114,7 @@ def test_a_job_on_a_rig_whose_rest_beats_the_plan_ends_at_rest():
     """The model plans 3.5 kPa in two chambers; on this rig every inflated setpoint is the same shape,
     worse than rest. The job must measure rest before it may end worse than it, and end there.
     Before: it stopped on the flat measured slope at the plan's neighbourhood, never measuring rest."""
-    rig = _coarse(load_rig(), 400)
-    own = SkinPredictor(rig)
-    state = own.skin.solve(TARGET_KPA)
-    target = Mesh(state.nodes_m.copy(), state.triangles.astype(np.int32), "inflated")
-    solver, sampler = setup_solver(rig, target, solver="model", predictor=own, pose_mode="fixed", max_actuations=12)
+    rig, solver, sampler = _model_job(12)
     res = drive(solver, PoppedPlant(rig, seed=2), sampler).result
     kinds = [h.kind for h in res.history]
     assert kinds[0] == "plan" and np.any(res.history[0].a_kpa > 1.0), res.history[0].a_kpa
@@ -123,11 +126,7 @@ def test_a_job_on_a_rig_whose_rest_beats_the_plan_ends_at_rest():
 def test_with_one_actuation_left_the_budget_goes_to_rest():
     """On the same rig with a budget of 3, the job is cut off before its checks end: its last actuation
     measures rest, and the result is rest. Before: the budget ended it at the plan's neighbourhood."""
-    rig = _coarse(load_rig(), 400)
-    own = SkinPredictor(rig)
-    state = own.skin.solve(TARGET_KPA)
-    target = Mesh(state.nodes_m.copy(), state.triangles.astype(np.int32), "inflated")
-    solver, sampler = setup_solver(rig, target, solver="model", predictor=own, pose_mode="fixed", max_actuations=3)
+    rig, solver, sampler = _model_job(3)
     res = drive(solver, PoppedPlant(rig, seed=2), sampler).result
     assert res.actuations == 3 and res.history[-1].kind == "rest", [h.kind for h in res.history]
     assert "budget" in res.reason and np.all(res.a_opt_kpa == 0.0), (res.a_opt_kpa, res.reason)
