@@ -477,8 +477,12 @@ class ResidualSolver(Solver):
         return (f"the step leads back to a point already measured (predicted gain {pred:.3g} mm², the noise floor "
                 f"{self._floor(ev):.3g} mm²)")
 
+    def _same_setpoint(self, a, b) -> bool:
+        """Are two pressure vectors one setpoint (every chamber within REPEAT_KPA)?"""
+        return float(np.max(np.abs(np.asarray(a) - np.asarray(b)))) <= self.REPEAT_KPA
+
     def _measured_before(self, a: np.ndarray) -> bool:
-        return any(float(np.max(np.abs(h.a_kpa - a))) <= self.REPEAT_KPA for h in self.history)
+        return any(self._same_setpoint(h.a_kpa, a) for h in self.history)
 
     def _remeasure_tried(self, base: Record) -> bool:
         """Has J been measured afresh by probes of every chamber from within one probe of this base? (Once
@@ -715,6 +719,7 @@ class ModelSolver(ResidualSolver):
         self._m_base: Record | None = None  # where the model's Jacobian ``_m_jac`` was last taken
         self._m_jac: np.ndarray | None = None
         self._choice = ""  # what the result is and why (``_best_measured``)
+        self._captures_cache: dict[tuple[int, bytes], tuple[Observation, list[float]]] = {}  # _captures_D
 
     def _sync_counts(self) -> None:
         self.model_solves, self.model_s = self.model.solves, self.model.compute_s
@@ -727,11 +732,19 @@ class ModelSolver(ResidualSolver):
         return noise_floor_mm2(ev, max(sigmas)) if sigmas else 0.0
 
     def _captures_D(self, rec: Record, pose: np.ndarray) -> list[float]:
-        """D of each capture of one actuation (the scan, and its repeat if any) under ``pose``."""
+        """D of each capture of one actuation (the scan, and its repeat if any) under ``pose``.
+
+        Kept per scan and pose: every judgement (``_value``, ``_setpoints``) re-reads the whole history,
+        and a scan's D under one pose never changes."""
         obs = rec.obs
+        key = (id(obs), pose.tobytes())
+        hit = self._captures_cache.get(key)
+        if hit is not None and hit[0] is obs:  # the scan itself is kept: an id is not reused under it
+            return hit[1]
         out = [self.objective.evaluate(obs.points_m, obs.normals, pose).D]
         if obs.repeat_points_m is not None:
             out.append(self.objective.evaluate(obs.repeat_points_m, obs.repeat_normals, pose).D)
+        self._captures_cache[key] = (obs, out)
         return out
 
     def _setpoints(self, pose: np.ndarray | None = None) -> list[dict]:
@@ -740,7 +753,7 @@ class ModelSolver(ResidualSolver):
         pose = self.pose.pose if pose is None else pose
         groups: list[dict] = []
         for rec in self.history:
-            g = next((g for g in groups if float(np.max(np.abs(g["a_kpa"] - rec.a_kpa))) <= self.REPEAT_KPA), None)
+            g = next((g for g in groups if self._same_setpoint(g["a_kpa"], rec.a_kpa)), None)
             if g is None:
                 g = {"a_kpa": rec.a_kpa, "records": [], "D": []}
                 groups.append(g)
@@ -754,8 +767,7 @@ class ModelSolver(ResidualSolver):
         """D of a measured setpoint as the solver judges it: the mean over every capture taken at it
         (each actuation's scan and its repeat, and any re-measurement), at pose ξ (default: the current)."""
         pose = self.pose.pose if xi is None else self.params.matrix(xi)
-        d = [x for h in self.history if float(np.max(np.abs(h.a_kpa - rec.a_kpa))) <= self.REPEAT_KPA
-             for x in self._captures_D(h, pose)]
+        d = [x for h in self.history if self._same_setpoint(h.a_kpa, rec.a_kpa) for x in self._captures_D(h, pose)]
         return float(np.mean(d)) if d else float(np.mean(self._captures_D(rec, pose)))
 
     def _base_value(self, ev: Evaluation) -> float:
@@ -775,7 +787,7 @@ class ModelSolver(ResidualSolver):
     def _captures_at(self, a) -> int:
         """How many captures the history holds at setpoint ``a`` (within REPEAT_KPA)."""
         return sum(1 + (h.obs.repeat_points_m is not None) for h in self.history
-                   if float(np.max(np.abs(h.a_kpa - a))) <= self.REPEAT_KPA)
+                   if self._same_setpoint(h.a_kpa, a))
 
     # A step is worth an actuation only if the gain it predicts could be confirmed by measuring it: above
     # the tie (``_tie``) by this many of its standard deviations (one-sided 95 %).
@@ -805,14 +817,12 @@ class ModelSolver(ResidualSolver):
         if tied:
             why += ("; within the measured noise of it: " + ", ".join(
                 f"{at(g)} kPa ({g['mean_D']:.5g} mm², {looks(g)})" for g in tied) + "; the lowest mean kept")
-        rest = next((g for g in groups if float(np.max(np.abs(g["a_kpa"] - self.a0))) <= self.REPEAT_KPA), None)
+        rest = next((g for g in groups if self._same_setpoint(g["a_kpa"], self.a0)), None)
         rest_note = ("; the starting pressures were not measured" if rest is None else
                      f"; the starting pressures measured {rest['mean_D']:.5g} mm² over {rest['captures']} captures")
         self._choice = f"result at {at(pick)} kPa: {why}{'' if rest is pick else rest_note}"
         rec = pick["records"][-1]
         return rec, self._evaluate(rec)
-
-
 
     def _measure(self, a_kpa, kind, before_evaluation=None):
         """Generator: ``Solver._measure``, counting the model's work before it; the last actuation of a
@@ -822,7 +832,7 @@ class ModelSolver(ResidualSolver):
                               "model_s": self.model_s})
         budget = self.options.max_actuations
         if budget and len(self.history) == budget - 1 and not self._measured_before(self.a0) \
-                and float(np.max(np.abs(np.asarray(a_kpa) - self.a0))) > self.REPEAT_KPA:
+                and not self._same_setpoint(a_kpa, self.a0):
             rec = yield from super()._measure(self.a0, "rest")
             self._noise(rec)
             self._at_pose(rec, *self._fit(rec.obs))
