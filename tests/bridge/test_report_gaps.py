@@ -31,7 +31,8 @@ def test_a_short_report_gap_does_not_fault_a_real_loss_does(rig_factory, stack):
     emu.go_silent()
     limit_s = rig.safety.stale_report_s
     wait_until(lambda: "stale_reports" in bridge.supervisor.faults, limit_s + 3, "the stale_reports fault")
-    silent = [s for s in rec.states if s.mode == "fault"]
-    assert silent and np.all(emu.duty() == 0)
+    # the supervisor holds the fault before the next tick publishes it: wait for the published state
+    wait_until(lambda: any(s.mode == "fault" for s in rec.states[n:]), 5, "a published state in fault mode")
+    assert np.all(emu.duty() == 0)
     emu.resume()
     wait_until(lambda: bridge.supervisor.mode == "inactive", 5, "recovered to inactive")
