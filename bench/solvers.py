@@ -135,6 +135,19 @@ def d_scores(truth: Truth, a_opt, best: dict) -> dict:
             "ratio_D": float(np.sqrt(d_opt / d_best)) if d_best > 0 else float("nan")}
 
 
+def held_kpa(sim: SimPlant, a_opt) -> np.ndarray:
+    """The setpoint the skin acts with when the rig, vented at the end of the job, is driven to the result
+    again (the customer's fitting, from rest), as measured pressures: on a plant with hysteresis and drift
+    the bladders then lag by their play and act with the gain the job's loadings have crept to. The truth
+    scores a setpoint history-free; this is the shape the result actually gives. Moves the plant's history."""
+    a_opt = np.asarray(a_opt, np.float64)
+    if sim.history is None:
+        return a_opt
+    sim.history.apply(np.zeros_like(a_opt))  # vented: every chamber at atmosphere
+    acting = sim.history.apply((a_opt - sim.offset_kpa) / sim.gain)
+    return sim.gain * acting + sim.offset_kpa
+
+
 def first_within(errors: list[float], limit: float) -> int | None:
     best = np.minimum.accumulate(errors)
     hit = np.flatnonzero(best <= limit)
@@ -214,6 +227,9 @@ def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str
            "trials_inside_limits": bool(np.all(trials >= model_rig.min_kpa() - 1e-12)
                                         and np.all(trials <= model_rig.max_kpa() + 1e-12))}
     row.update(d_scores(truth, a_opt, best))
+    held_mean, _ = truth.error_mm(held_kpa(sim, a_opt))
+    row.update({"held_mean_mm": held_mean, "held_ratio": held_mean / b if b > 0 else float("nan"),
+                "trials_kpa": trials.tolist()})
     if setpoint_kpa is None:
         setpoint_kpa = reach_manifest().get("bodies", {}).get(body, {}).get("setpoint_kpa")
     if setpoint_kpa is not None:
@@ -405,8 +421,8 @@ def cmd_table(args) -> int:
     order = list(BUDGET)
     rows.sort(key=lambda r: (r["plant"], not r["body"].startswith("reach"), r["body"], order.index(r["solver"])))
     print("| plant | body | solver | actuations (budget) | best reachable mm | final mean / max mm (plant truth) "
-          f"| ratio | to 1.10× | to 1.05× | to 1.05× + {ALLOW_MM} mm | pressure error kPa | hardware min | note |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+          f"| ratio | held ratio | to 1.10× | to 1.05× | to 1.05× + {ALLOW_MM} mm | pressure error kPa | hardware min | note |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     for r in rows:
         note = []
         if not r["trials_inside_limits"]:
@@ -417,7 +433,7 @@ def cmd_table(args) -> int:
             note.append(f"{r['model_solves']} model solves")
         print(f"| {r['plant']} | {r['body']} | {r['solver']} | {r['actuations']} ({r['budget']}) | "
               f"{r['best_reachable_mm']:.3f} | {r['true_mean_mm']:.3f} / {r['true_max_mm']:.2f} | {r['ratio']:.3f} | "
-              f"{_fmt(r['to_1.10'], 'd')} | {_fmt(r['to_1.05'], 'd')} | {_fmt(_within(r, 1.05), 'd')} | "
+              f"{_fmt(r.get('held_ratio'), '.3f')} | {_fmt(r['to_1.10'], 'd')} | {_fmt(r['to_1.05'], 'd')} | {_fmt(_within(r, 1.05), 'd')} | "
               f"{_fmt(r.get('a_err_kpa'))} | "
               f"{r['hardware_s'] / 60:.1f} | {'; '.join(note)} |")
     print()
@@ -450,7 +466,7 @@ def family_table(rows: list[dict], order: list[str]) -> None:
     print(f"| targets | solver | cases | median actuations to 1.05× + {ALLOW_MM} mm | reached it | "
           "median to 1.05× | median ratio | worst ratio (case) | median √(D/D best) | worst √(D/D best) | "
           "median scan noise mm (split / two captures) | median rig min | worst rig min |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     groups = {}
     for r in rows:
         kind = "reachable" if r["body"].startswith("reach") else "bodies"
@@ -462,10 +478,12 @@ def family_table(rows: list[dict], order: list[str]) -> None:
         noise = [r["noise_mm"] for r in rs if r.get("noise_mm") is not None]
         pair = [r["scan_noise_mm"] for r in rs if r.get("scan_noise_mm") is not None and np.isfinite(r["scan_noise_mm"])]
         rd = [r["ratio_D"] for r in rs if r.get("ratio_D") is not None]
+        held = [r["held_ratio"] for r in rs if r.get("held_ratio") is not None]
         rig_min = [r["hardware_s"] / 60 for r in rs]
         print(f"| {kind} | {solver} | {len(rs)} ({len({r['plant'] for r in rs})} plants) | {np.median(allow):.1f} | "
               f"{sum(_within(r, 1.05) is not None for r in rs)}/{len(rs)} | {np.median(to105):.1f} | "
               f"{np.median([r['ratio'] for r in rs]):.3f} | {worst['ratio']:.3f} ({worst['plant']} {worst['body']}) | "
+              f"{_fmt(float(np.median(held)) if held else None, '.3f')} | {sum(h <= 1.05 for h in held)}/{len(held)} | "
               f"{_fmt(float(np.median(rd)) if rd else None, '.3f')} | {_fmt(max(rd) if rd else None, '.3f')} | "
               f"{_fmt(float(np.median(noise)) if noise else None, '.3f')} / "
               f"{_fmt(float(np.median(pair)) if pair else None, '.3f')} | {np.median(rig_min):.1f} | "
