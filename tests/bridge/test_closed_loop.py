@@ -185,7 +185,8 @@ def test_port_closed_and_reopened_reconnects(rig_factory, stack):
     wait_until(lambda: rec.states[-1].settled, 10, "settled")
     emu.close_port()
     wait_until(lambda: "link_lost" in bridge.supervisor.faults, 2, "link-lost fault")
-    assert not rec.states[-1].link_up and rec.states[-1].mode == "fault"
+    # the supervisor holds the fault before the next tick publishes it: wait for the published state
+    wait_until(lambda: not rec.states[-1].link_up and rec.states[-1].mode == "fault", 2, "the fault published")
     emu.reopen_port()
     wait_until(lambda: bridge.supervisor.mode == "inactive", 5, "reconnected and configured again")
     assert bridge.link.reconnects == 1
