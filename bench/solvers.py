@@ -382,6 +382,20 @@ def cmd_run(args) -> int:
     return 0
 
 
+def truth_for_row(model_rig, out: Path, row: dict) -> Truth:
+    """The truth a result row was scored on (its plant, target and pose mode), built again."""
+    plant = row["plant"]
+    plant_rig = (variant_rig(model_rig, int(plant.split("-", 1)[1])) if plant.startswith("cablenet-")
+                 else load_rig(rig_path(plant)))
+    ply = out / "targets" / f"{plant}__{row['body']}.ply"
+    mesh = load_mesh(ply, units="m") if ply.exists() else load_target(row["body"])
+    solver, _ = setup_solver(model_rig, mesh, solver="lm", pose_mode=row["pose_mode"])
+    objective = solver.objective
+    objective.restrict_to_target(np.eye(4))
+    centre = SkinPredictor(model_rig).predict(np.zeros(model_rig.k)).points_m[objective.mask].mean(axis=0)
+    return Truth(model_rig, plant_rig, objective, row["pose_mode"], centre)
+
+
 def cmd_rescore(args) -> int:
     """Add the D scores (``d_scores``) to result rows written before they were recorded."""
     model_rig = load_rig(rig_path(args.rig), calibration=True)
@@ -391,20 +405,60 @@ def cmd_rescore(args) -> int:
             row = json.loads(path.read_text())
             if "ratio_D" in row:
                 continue
-            plant = row["plant"]
-            plant_rig = (variant_rig(model_rig, int(plant.split("-", 1)[1])) if plant.startswith("cablenet-")
-                         else load_rig(rig_path(plant)))
-            ply = out / "targets" / f"{plant}__{row['body']}.ply"
-            mesh = load_mesh(ply, units="m") if ply.exists() else load_target(row["body"])
-            solver, _ = setup_solver(model_rig, mesh, solver="lm", pose_mode=row["pose_mode"])
-            objective = solver.objective
-            objective.restrict_to_target(np.eye(4))
-            centre = SkinPredictor(model_rig).predict(np.zeros(model_rig.k)).points_m[objective.mask].mean(axis=0)
-            truth = Truth(model_rig, plant_rig, objective, row["pose_mode"], centre)
-            best = json.loads((out / f"reach__{plant}__{row['body']}.json").read_text())
+            truth = truth_for_row(model_rig, out, row)
+            best = json.loads((out / f"reach__{row['plant']}__{row['body']}.json").read_text())
             row.update(d_scores(truth, row["a_opt_kpa"], best))
             path.write_text(json.dumps(row, indent=1))
             print(f"{path.name}: √(D/D_best) {row['ratio_D']:.3f} (mean-error ratio {row['ratio']:.3f})", flush=True)
+    return 0
+
+
+def cmd_floors(args) -> int:
+    """Reachable targets: what the 1.05× bar on the mean error asks of D, in the scan's noise floors.
+
+    For each result row, the truth along the straight line from the best reachable's pressures to the
+    solver's result: where the mean error first reaches 1.05× the best (bisection), the excess of D over
+    the best there, against the noise floor of D at the best (``noise_floor_mm2`` with the job's split-scan
+    σ, and with its two-capture σ). A bar below one floor is one no measurement of D can confirm."""
+    from optimizer_service.residual import noise_floor_mm2
+
+    model_rig = load_rig(rig_path(args.rig), calibration=True)
+    print("| plant | target | solver | ratio (mean error) | √(D/D best) | D − D best at the result mm² | "
+          "D − D best at 1.05× mm² | noise floor split / two captures mm² | the 1.05× bar in split floors |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    bars = []
+    for d in args.out:
+        out = Path(d)
+        for path in sorted(out.glob("solve__*__reach_*.json")):
+            row = json.loads(path.read_text())
+            if row["solver"] not in args.solvers.split(","):
+                continue
+            truth = truth_for_row(model_rig, out, row)
+            best = json.loads((out / f"reach__{row['plant']}__{row['body']}.json").read_text())
+            a_best, a_opt = np.array(best["a_kpa"]), np.array(row["a_opt_kpa"])
+            ev_best = truth.evaluation(a_best)
+            bar_mm = 1.05 * ev_best.mean_err_mm
+            d_bar = float("nan")
+            if row["ratio"] > 1.05:
+                lo_t, hi_t = 0.0, 1.0  # mean error ≤ bar at lo_t, > bar at hi_t
+                for _ in range(args.bisections):
+                    t = 0.5 * (lo_t + hi_t)
+                    if truth.evaluation(a_best + t * (a_opt - a_best)).mean_err_mm <= bar_mm:
+                        lo_t = t
+                    else:
+                        hi_t = t
+                d_bar = truth.evaluation(a_best + hi_t * (a_opt - a_best)).D - ev_best.D
+            split = noise_floor_mm2(ev_best, row.get("noise_mm") or float("nan"))
+            pair = noise_floor_mm2(ev_best, row.get("scan_noise_mm") or float("nan"))
+            if np.isfinite(d_bar) and split > 0:
+                bars.append(d_bar / split)
+            print(f"| {row['plant']} | {row['body']} | {row['solver']} | {row['ratio']:.3f} | {row['ratio_D']:.3f} | "
+                  f"{row['true_D_mm2'] - row['best_D_mm2']:.2f} | {_fmt(d_bar if np.isfinite(d_bar) else None)} | "
+                  f"{split:.2f} / {_fmt(pair if pair > 0 else None)} | "
+                  f"{_fmt(d_bar / split if np.isfinite(d_bar) and split > 0 else None)} |", flush=True)
+    if bars:
+        print(f"\nThe 1.05× bar in split-scan noise floors of D: median {np.median(bars):.2f}, "
+              f"range {min(bars):.2f}–{max(bars):.2f} over {len(bars)} results above it.")
     return 0
 
 
@@ -567,6 +621,11 @@ def main(argv=None) -> int:
     rs = sub.add_parser("rescore", help="add the D scores to rows written without them")
     rs.add_argument("out", nargs="+")
     rs.add_argument("--rig", default="sim")
+    fl = sub.add_parser("floors", help="reachable targets: the 1.05× bar on the mean error in noise floors of D")
+    fl.add_argument("out", nargs="+")
+    fl.add_argument("--rig", default="sim")
+    fl.add_argument("--solvers", default="model,lm,dfols,hybrid")
+    fl.add_argument("--bisections", type=int, default=7)
     w = sub.add_parser("weight")
     w.add_argument("--rig", default="sim")
     w.add_argument("--weights", default="0,0.003,0.3,3,30")
@@ -576,7 +635,7 @@ def main(argv=None) -> int:
     wt.add_argument("out")
     args = p.parse_args(argv)
     return {"make-reach": cmd_make_reach, "run": cmd_run, "table": cmd_table, "rescore": cmd_rescore,
-            "weight": cmd_weight, "weight-table": cmd_weight_table}[args.cmd](args)
+            "floors": cmd_floors, "weight": cmd_weight, "weight-table": cmd_weight_table}[args.cmd](args)
 
 
 if __name__ == "__main__":
