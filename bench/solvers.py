@@ -518,7 +518,8 @@ def cmd_table(args) -> int:
 def family_table(rows: list[dict], order: list[str]) -> None:
     """One line per solver and target kind over the whole plant family: the issue-24 table."""
     print(f"| targets | solver | cases | median actuations to 1.05× + {ALLOW_MM} mm | reached it | "
-          "median to 1.05× | median ratio | worst ratio (case) | median √(D/D best) | worst √(D/D best) | "
+          "median to 1.05× | median ratio | worst ratio (case) | median held ratio | held ≤ 1.05 | "
+          "median √(D/D best) | worst √(D/D best) | "
           "median scan noise mm (split / two captures) | median rig min | worst rig min |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     groups = {}
