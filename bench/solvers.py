@@ -187,8 +187,8 @@ class TimedPlant:
 
 
 def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str, mesh: Mesh, best: dict,
-              seed: int, pose_mode=None, setpoint_kpa=None, history: bool = True) -> dict:
-    sim = SimPlant(model_rig, plant_rig=plant_rig, seed=seed)
+              seed: int, pose_mode=None, setpoint_kpa=None, history: bool = True, undershoot_kpa: float = 0.0) -> dict:
+    sim = SimPlant(model_rig, plant_rig=plant_rig, seed=seed, undershoot_kpa=undershoot_kpa)
     if not history:  # the plant without its pressure hysteresis and drift: it then answers as its truth does
         sim.history = None
     plant = TimedPlant(sim)
@@ -217,6 +217,7 @@ def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str
     b = best["mean_mm"]
     trials = np.array(plant.trials)
     row = {"plant": plant_name, "body": body, "solver": solver_name, "state": state, "reason": reason,
+           "undershoot_kpa": undershoot_kpa,
            "actuations": len(plant.trials), "budget": budget, "pose_mode": pose_mode,
            "a_opt_kpa": [float(x) for x in a_opt], "true_mean_mm": final_mean, "true_max_mm": final_max,
            "measured_mean_mm": measured["mean"], "measured_max_mm": measured["max"], "best_reachable_mm": b,
@@ -373,7 +374,8 @@ def cmd_run(args) -> int:
             for solver_name in todo:
                 path = out / f"solve__{plant_name}__{body}__{solver_name}.json"
                 row = solve_row(solver_name, model_rig, plant_rig, plant_name, body, mesh, best, args.seed,
-                                args.pose_mode, setpoint, history=not args.no_history)
+                                args.pose_mode, setpoint, history=not args.no_history,
+                                undershoot_kpa=args.undershoot)
                 path.write_text(json.dumps(row, indent=1))
                 print(f"{plant_name:20s} {body:9s} {solver_name:11s} act {row['actuations']:3d} true mean "
                       f"{row['true_mean_mm']:6.3f} ({row['ratio']:.3f}x best {row['best_reachable_mm']:.3f}) "
@@ -611,6 +613,9 @@ def main(argv=None) -> int:
                    help="start no new case after this much wall time (a re-run goes on where it stopped)")
     r.add_argument("--no-history", action="store_true",
                    help="the plants without their pressure hysteresis and drift (use another --out)")
+    r.add_argument("--undershoot", type=float, default=0.0, metavar="KPA",
+                   help="approach every setpoint from below: a chamber going down passes KPA below it first "
+                        "(SimPlant undershoot_kpa; use another --out)")
     r.add_argument("--solvers", default=",".join(BUDGET))
     r.add_argument("--out", default="/tmp/mannequin-bench-solvers")
     r.add_argument("--seed", type=int, default=0)

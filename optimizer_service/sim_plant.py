@@ -28,10 +28,16 @@ REPEAT_FRAME = 1 << 20
 class SimPlant(Plant):
     """In-process simulated rig. ``nodes`` overrides the skin resolution (coarse meshes for tests);
     ``plant_rig`` (a RigConfig or a path) gives the physics, sensors and camera pose a rig file of their own.
+
+    ``undershoot_kpa`` > 0: every setpoint is approached from below, as one drives an actuator with play:
+    a chamber whose pressure goes down passes this far below its new setpoint first (not below zero), so
+    its bladders always end on the rising branch of their hysteresis (only a plant with hysteresis,
+    ``simulation.cablenet``, answers differently). Not yet a rig option: ``bench/solvers.py --undershoot``.
     """
 
     def __init__(self, rig: RigConfig, *, seed: int | None = None, nodes: int | None = None,
-                 scanner_normals: bool = False, plant_rig: RigConfig | str | None = None) -> None:
+                 scanner_normals: bool = False, plant_rig: RigConfig | str | None = None,
+                 undershoot_kpa: float = 0.0) -> None:
         from optimizer_service.model import sensor_map
         from scanner_service.processing import process_cloud
         from shared.config import load_rig
@@ -57,6 +63,10 @@ class SimPlant(Plant):
         self.seed = rig.simulation.seed if seed is None else int(seed)
         self.skin = skin_model_for(physics)
         self.history = chamber_history_for(physics)  # the plant's hysteresis and drift, if it has any
+        if not undershoot_kpa >= 0.0:
+            raise PlantError(f"undershoot_kpa must be >= 0, got {undershoot_kpa!r}")
+        self.undershoot_kpa = float(undershoot_kpa)
+        self._last_kpa: np.ndarray | None = None  # the last setpoint, for the approach from below
         self.scanner = VirtualScanner(camera_cfg, seed=self.seed)
         self._scanner_cfg = scanner_cfg
         self._process = process_cloud
@@ -76,7 +86,12 @@ class SimPlant(Plant):
 
         true_kpa = (a_kpa - self.offset_kpa) / self.gain  # the bridge regulates the measured pressure to a
         if self.history is not None:
+            if self.undershoot_kpa > 0 and self._last_kpa is not None and np.any(a_kpa < self._last_kpa):
+                # the chambers going down pass below their setpoint first (a pressure move, no settling or scan)
+                via = np.where(a_kpa < self._last_kpa, np.maximum(a_kpa - self.undershoot_kpa, 0.0), a_kpa)
+                self.history.apply((via - self.offset_kpa) / self.gain)
             true_kpa = self.history.apply(true_kpa)
+        self._last_kpa = a_kpa.copy()
         try:
             v, t = self.skin_mesh(true_kpa)
         except SkinSolveError as exc:

@@ -134,3 +134,22 @@ def test_chamber_history_lags_both_ways_and_drifts(rig):
     seen = [drift.apply([5.0])[0] for _ in range(100)]
     assert seen[0] == pytest.approx(5.0) and 5.0 < seen[10] < seen[-1] <= 5.0 * 1.03
     assert chamber_history_for(rig) is None  # the model rig has none
+
+
+@pytest.mark.parametrize("undershoot_kpa", [1.0, 0.0])
+def test_a_setpoint_approached_from_below_gives_one_shape_whatever_the_path(rig, undershoot_kpa):
+    from optimizer_service.plant import PlantError
+    from optimizer_service.sim_plant import SimPlant
+
+    plant = SimPlant(rig, plant_rig=str(RIGS_DIR / "plants" / "variant-1.toml"), nodes=COARSE_NODES,
+                     undershoot_kpa=undershoot_kpa)
+    plant.history = ChamberHistory(np.full(4, 0.3), np.zeros(4))  # play only: drift would differ with the count
+    a = np.array([5.0, 4.0, 5.0, 6.0])
+    plant.actuate(a)
+    from_below = plant.last_state.nodes_m.copy()
+    plant.actuate(a + 2.0)
+    plant.actuate(a)  # from above: with the undershoot the chambers pass 1 kPa below a first
+    same = np.allclose(plant.last_state.nodes_m, from_below, atol=1e-6)
+    assert same == (undershoot_kpa > 0)
+    with pytest.raises(PlantError, match="undershoot_kpa"):
+        SimPlant(rig, nodes=COARSE_NODES, undershoot_kpa=-1.0)
