@@ -517,6 +517,26 @@ def cmd_table(args) -> int:
     return 0
 
 
+def cmd_cases(args) -> int:
+    """One line per plant and target, a column per solver: actuations, ratio, held ratio (the issue-24 table's
+    every case, compact)."""
+    rows = [json.loads(p.read_text()) for d in args.out for p in sorted(Path(d).glob("solve__*.json"))]
+    order = [s for s in BUDGET if any(r["solver"] == s for r in rows)]
+    cases: dict[tuple[str, str], dict] = {}
+    for r in rows:
+        cases.setdefault((r["plant"], r["body"]), {})[r["solver"]] = r
+    key = lambda c: (c[0] != "sim", int(c[0].split("-")[1]) if c[0].startswith("cablenet-") else 0, c[1])  # noqa: E731
+    print("| plant | target | best reachable mm | " + " | ".join(f"{s}: actuations, ratio, held" for s in order) + " |")
+    print("| --- | --- | --- | " + " | ".join("---" for _ in order) + " |")
+    for c in sorted(cases, key=key):
+        by = cases[c]
+        best = next(iter(by.values()))["best_reachable_mm"]
+        cells = [f"{by[s]['actuations']}, {by[s]['ratio']:.3f}, {_fmt(by[s].get('held_ratio'), '.3f')}" if s in by else "—"
+                 for s in order]
+        print(f"| {c[0]} | {c[1]} | {best:.3f} | " + " | ".join(cells) + " |")
+    return 0
+
+
 def family_table(rows: list[dict], order: list[str]) -> None:
     """One line per solver and target kind over the whole plant family: the issue-24 table."""
     print(f"| targets | solver | cases | median actuations to 1.05× + {ALLOW_MM} mm | reached it | "
@@ -627,6 +647,8 @@ def main(argv=None) -> int:
     rs = sub.add_parser("rescore", help="add the D scores to rows written without them")
     rs.add_argument("out", nargs="+")
     rs.add_argument("--rig", default="sim")
+    cs = sub.add_parser("cases", help="every case on one line, a column per solver")
+    cs.add_argument("out", nargs="+")
     fl = sub.add_parser("floors", help="reachable targets: the 1.05× bar on the mean error in noise floors of D")
     fl.add_argument("out", nargs="+")
     fl.add_argument("--rig", default="sim")
@@ -641,7 +663,7 @@ def main(argv=None) -> int:
     wt.add_argument("out")
     args = p.parse_args(argv)
     return {"make-reach": cmd_make_reach, "run": cmd_run, "table": cmd_table, "rescore": cmd_rescore,
-            "floors": cmd_floors, "weight": cmd_weight, "weight-table": cmd_weight_table}[args.cmd](args)
+            "floors": cmd_floors, "cases": cmd_cases, "weight": cmd_weight, "weight-table": cmd_weight_table}[args.cmd](args)
 
 
 if __name__ == "__main__":
