@@ -70,7 +70,7 @@ class Firmware:
         self._last_feed_us = 0
         self._next_report_us = 0
         self.rx_errors = 0  # frames that failed to decode (sent back in every SensorReport)
-        self._limits_prev = np.zeros(self.k, dtype=np.int64)
+        self._limits_prev = [0] * self.k
         self._out = bytearray()
         self.silent = False
         self.commands_received = 0
@@ -155,20 +155,22 @@ class Firmware:
             self.watchdog_tripped = True
             self.duty[:] = 0.0
             self._send(p.Fault(self.time_us, p.FAULT_WATCHDOG, 0xFF, self.watchdog_ms))
-        lo, hi = self.plant.limits()
-        duty = np.where((lo & (self.duty < 0)) | (hi & (self.duty > 0)), 0.0, self.duty)
-        self.plant.step(duty, step_us * 1e-6)
+        plant = self.plant
+        lo, hi = plant.limit_flags()  # a closed switch cuts the motor's drive further into it
+        plant.step([0.0 if (d < 0 and a) or (d > 0 and b) else d for d, a, b in zip(self.duty.tolist(), lo, hi)],
+                   step_us * 1e-6)
         self.time_us += step_us
-        lo, hi = self.plant.limits()
-        limits = lo.astype(np.int64) * p.LIMIT_RETRACTED + hi.astype(np.int64) * p.LIMIT_EXTENDED
-        for ch in np.flatnonzero(limits & ~self._limits_prev):
-            self._send(p.Fault(self.time_us, p.FAULT_LIMIT, int(ch), int(limits[ch])))
+        lo, hi = plant.limit_flags()
+        limits = [a * p.LIMIT_RETRACTED + b * p.LIMIT_EXTENDED for a, b in zip(lo, hi)]
+        for ch, (now, before) in enumerate(zip(limits, self._limits_prev)):
+            if now & ~before:
+                self._send(p.Fault(self.time_us, p.FAULT_LIMIT, ch, now))
         self._limits_prev = limits
         if self.time_us >= self._next_report_us:
             self._next_report_us = self.time_us + self.report_period_us
             self._send(self._report(limits))
 
-    def _report(self, limits: np.ndarray) -> p.SensorReport:
+    def _report(self, limits: list[int]) -> p.SensorReport:
         true = self.plant.pressure_kpa
         noisy = true + self.rng.normal(0.0, self.cfg.noise_kpa, self.k) if self.cfg.noise_kpa else true
         counts = np.clip(np.round(self._offset + noisy / self._gain), 0, self.adc_max).astype(int)
