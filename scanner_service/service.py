@@ -33,12 +33,6 @@ from .sources import RawFrame, SourceError, SourceFinished, make_source
 
 SERVICE = "scanner"
 HISTORY_FRAMES = 96  # raw frames kept for captures (>= the largest n_frames, 64)
-# the virtual source keeps rendering this long after the last capture's wait ended, for the back-to-back
-# captures of a job's settle check (the next one asked within ~1 s); a capture needs frames after its own
-# moment, so rendering longer only costs CPU (2.5 s of 3 s between a job's captures: half the scanner's
-# CPU, no change in capture latency, BENCHMARKS.md "scanner3"); then nothing is rendered until a capture
-# or a live subscriber comes
-WANTED_HOLD_S = 1.0
 MAX_CAPTURES = 8  # captures waiting at once; more are rejected as busy
 RESERVED_CAPTURES = 2  # of those, kept for the optimizer (requester "optimizer"): others cannot block a job
 RESERVED_FOR = "optimizer"
@@ -142,7 +136,6 @@ class ScannerService:
         }
         self._seq = 0
         self._waiting = 0  # captures waiting for frames
-        self._last_wanted = time.monotonic()  # render from the start: a first capture finds frames at once
         self.source = make_source(rig, self._on_source_error, self._latest_surface, self._wanted)
 
     # ---------------------------------------------------------------------------------------------
@@ -386,10 +379,12 @@ class ScannerService:
             self.counters["captures_ok" if ok else "captures_failed"] += 1
 
     def _wanted(self) -> bool:
-        """Whether frames are needed now: a capture waits, one came within WANTED_HOLD_S (a job's next is
-        due soon), or the live cloud has a subscriber. The virtual source renders only then."""
+        """Whether frames are needed now: a capture waits, or the live cloud has a subscriber. The virtual
+        source renders only then. Rendering on for a second after each capture, for the next one of a job's
+        settle check, cost a third of the scanner's CPU in a job and made the job no faster (BENCHMARKS.md,
+        "suitecut"): a capture waits for frames after its own moment, at most a tick longer without it."""
         with self._lock:
-            if self._waiting or time.monotonic() - self._last_wanted < WANTED_HOLD_S:
+            if self._waiting:
                 return True
         return self._watched()
 
@@ -408,7 +403,6 @@ class ScannerService:
                     self._history_cond.wait(min(left, 0.5))
             finally:
                 self._waiting -= 1
-                self._last_wanted = time.monotonic()  # the hold runs from the end of the wait
 
     def _capture(self, query, request: msg.CaptureRequest, slot: threading.BoundedSemaphore) -> None:
         try:

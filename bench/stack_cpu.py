@@ -1,6 +1,6 @@
-"""CPU of the virtual rig at rest and at work: the emulator's firmware, the emulator beside a bridge, an idle stack.
+"""CPU of the virtual rig at rest and at work: the emulator's firmware, the emulator beside a bridge, a stack.
 
-    .venv/bin/python bench/emulator_cpu.py [--base DIR] [--seconds 20] [--rounds 2] [--stack]
+    .venv/bin/python bench/stack_cpu.py --base DIR [--seconds 20] [--rounds 2] [--stack] [--job]
 
 Every row runs the code of this checkout ("new") and of ``--base`` ("old", a checkout of the code before
 the change, e.g. ``git archive 7d4317d shared simulation firmware_bridge deploy/rigs | tar -x -C DIR``),
@@ -14,7 +14,9 @@ user + system seconds of the process (``/proc/PID/stat``), not wall time.
   in this process at 30 Hz: the emulator process's share of a core over ``--seconds`` with the bridge
   inactive (a stack at rest), then tracking a step sequence.
 - ``--stack``: router + sim + bridge + scanner + optimizer of the e2e tests' rig (tests/e2e/stack.py),
-  idle, every process's share of a core over ``--seconds``.
+  idle, every process's share of a core over ``--seconds`` (a process with its children: the sim's skin worker).
+- ``--job``: the same stack runs one job of the e2e tests (hybrid, one step, at most 4 actuations from
+  3 kPa everywhere): every service's CPU seconds over the job, and the job's wall time.
 """
 
 from __future__ import annotations
@@ -38,8 +40,11 @@ from tests.support import PYTHON, Proc, free_tcp_port, mannequin, wait_until  # 
 
 TCK = os.sysconf("SC_CLK_TCK")
 FIRMWARE = """
-import sys, time
-from tests.simulation.firmware_trace import drive, rig_with_k
+import importlib.util, sys, time
+spec = importlib.util.spec_from_file_location("firmware_trace", sys.argv[3])  # this checkout's, on either code
+trace = importlib.util.module_from_spec(spec)
+spec.loader.exec_module(trace)
+drive, rig_with_k = trace.drive, trace.rig_with_k
 from simulation.emulator import Firmware
 k, seconds = int(sys.argv[1]), float(sys.argv[2])
 fw = Firmware(rig_with_k(k))
@@ -54,13 +59,27 @@ STEPS = ([4.0, 2.0, 6.0, 1.0], [8.0, 8.0, 8.0, 8.0], [2.0, 5.0, 0.0, 9.0], [0.0,
 
 
 def cpu_s(pid: int) -> float:
-    f = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(f[11]) + int(f[12])) / TCK
+    """User + system CPU seconds of a process and its living descendants (the sim's skin worker)."""
+    stats = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                f = (entry / "stat").read_text().rsplit(")", 1)[1].split()
+            except OSError:
+                continue
+            stats[int(entry.name)] = (int(f[1]), (int(f[11]) + int(f[12])) / TCK)
+    tree, grew = {pid}, True
+    while grew:
+        more = {p for p, (parent, _) in stats.items() if parent in tree} - tree
+        tree |= more
+        grew = bool(more)
+    return sum(stats[p][1] for p in tree if p in stats)
 
 
 def firmware_row(code: Path, k: int, seconds: float) -> tuple[float, float]:
     env = {**os.environ, "PYTHONPATH": f"{code}:{ROOT}"}
-    out = subprocess.run([PYTHON, "-c", FIRMWARE, str(k), str(seconds)], cwd=code, env=env, check=True,
+    trace = ROOT / "tests" / "simulation" / "firmware_trace.py"
+    out = subprocess.run([PYTHON, "-c", FIRMWARE, str(k), str(seconds), str(trace)], cwd=code, env=env, check=True,
                          capture_output=True, text=True).stdout.split()
     return float(out[0]), float(out[1])
 
@@ -96,27 +115,73 @@ def emulator_row(code: Path, tmp: Path, seconds: float, name: str) -> tuple[floa
     return rest, active
 
 
-def stack_row(code: Path, tmp: Path, seconds: float) -> dict[str, float]:
-    from tests.e2e.stack import SERVICES, write_test_rig
+class Stack:
+    """Router and the four services of the e2e tests' rig, run from ``code``."""
 
-    folder = Path(tempfile.mkdtemp(dir=tmp))
-    env = {"PYTHONPATH": f"{code}:{ROOT}"}
-    endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
-    rig = write_test_rig(folder)
-    procs = {"router": Proc(mannequin("router", "--listen", endpoint), "router", folder, cwd=code, env=env)}
-    try:
-        procs["router"].wait_for("mannequin router: ready", 20)
-        for name in SERVICES:
-            procs[name] = Proc(mannequin(name, "--rig", str(rig), "--connect", endpoint), name, folder,
-                               cwd=code, env=env)
-            procs[name].wait_for(rf"mannequin {name}: ready", 120)
+    def __init__(self, code: Path, tmp: Path):
+        from tests.e2e.stack import SERVICES, write_test_rig
+
+        folder = Path(tempfile.mkdtemp(dir=tmp))
+        env = {"PYTHONPATH": f"{code}:{ROOT}"}
+        self.endpoint = f"tcp/127.0.0.1:{free_tcp_port()}"
+        self.rig = write_test_rig(folder)
+        self.procs = {"router": Proc(mannequin("router", "--listen", self.endpoint), "router", folder, cwd=code,
+                                     env=env)}
+        try:
+            self.procs["router"].wait_for("mannequin router: ready", 20)
+            for name in SERVICES:
+                self.procs[name] = Proc(mannequin(name, "--rig", str(self.rig), "--connect", self.endpoint), name,
+                                        folder, cwd=code, env=env)
+                self.procs[name].wait_for(rf"mannequin {name}: ready", 120)
+        except BaseException:
+            self.stop()
+            raise
         time.sleep(3.0)
-        c0 = {n: cpu_s(p.popen.pid) for n, p in procs.items()}
-        time.sleep(seconds)
-        return {n: (cpu_s(p.popen.pid) - c0[n]) / seconds for n, p in procs.items()}
-    finally:
-        for p in reversed(list(procs.values())):
+
+    def cpu(self) -> dict[str, float]:
+        return {n: cpu_s(p.popen.pid) for n, p in self.procs.items()}
+
+    def stop(self) -> None:
+        for p in reversed(list(self.procs.values())):
             p.stop()
+
+
+def stack_row(code: Path, tmp: Path, seconds: float) -> dict[str, float]:
+    stack = Stack(code, tmp)
+    try:
+        c0 = stack.cpu()
+        time.sleep(seconds)
+        return {n: (c - c0[n]) / seconds for n, c in stack.cpu().items()}
+    finally:
+        stack.stop()
+
+
+def job_row(code: Path, tmp: Path) -> dict[str, float]:
+    """CPU seconds of every service over one job, and the job's wall time (key "wall")."""
+    from shared.config import ZenohConfig, load_rig
+    from shared.keys import Keys
+    from shared.session import make_zenoh_config, open_session
+    from tests.e2e.stack import OPEN, Progress, submit
+
+    stack = Stack(code, tmp)
+    try:
+        client = open_session(make_zenoh_config(ZenohConfig(connect=[stack.endpoint])))
+        keys = Keys(load_rig(stack.rig).name)
+        progress = Progress(client, keys)
+        try:
+            c0, t0 = stack.cpu(), time.monotonic()
+            reply = submit(client, keys, max_steps=1, initial_kpa=OPEN, options={"max_actuations": 4})
+            assert reply.ok, reply.reason
+            res = wait_until(lambda: progress.result(reply.job.job_id), 300, "the job's result")
+            assert res.state == "done", res.reason
+            out = {n: c - c0[n] for n, c in stack.cpu().items()}
+            out["wall"] = time.monotonic() - t0
+            return out
+        finally:
+            progress.close()
+            client.close()
+    finally:
+        stack.stop()
 
 
 def main() -> int:
@@ -125,12 +190,14 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=20.0)
     ap.add_argument("--rounds", type=int, default=2)
     ap.add_argument("--stack", action="store_true")
+    ap.add_argument("--job", action="store_true")
     args = ap.parse_args()
     codes = {"old": args.base.resolve(), "new": ROOT}
     lines = [f"{platform.node()}: nproc {os.cpu_count()}, load {os.getloadavg()[0]:.2f} at the start"]
     fw = {(c, k): [] for c in codes for k in (4, 8)}
     emu = {c: [] for c in codes}
     stack = {c: [] for c in codes}
+    job = {c: [] for c in codes}
     with tempfile.TemporaryDirectory() as d:
         tmp = Path(d)
         for i in range(args.rounds):
@@ -140,7 +207,9 @@ def main() -> int:
                 emu[c].append(emulator_row(code, tmp, args.seconds, f"emu-{c}-{i}"))
                 if args.stack:
                     stack[c].append(stack_row(code, tmp, args.seconds))
-                print(c, i, fw[c, 4][-1], emu[c][-1], stack[c][-1] if args.stack else "", flush=True)
+                if args.job:
+                    job[c].append(job_row(code, tmp))
+                print(c, i, fw[c, 4][-1], emu[c][-1], stack[c][-1:], job[c][-1:], flush=True)
     med = lambda rows, j: float(np.median([row[j] for row in rows]))  # noqa: E731
     lines += ["", f"Median of {args.rounds} rounds; ratio = old / new.", "",
               "| what | old | new | ratio |", "| --- | --- | --- | --- |"]
@@ -156,6 +225,12 @@ def main() -> int:
             o = float(np.median([row[name] for row in stack["old"]])) * 100
             n = float(np.median([row[name] for row in stack["new"]])) * 100
             lines.append(f"| idle stack, {name}: % of a core | {o:.1f} | {n:.1f} | {o / n if n else float('nan'):.2f} |")
+    if args.job:
+        for name in job["old"][0]:
+            o = float(np.median([row[name] for row in job["old"]]))
+            n = float(np.median([row[name] for row in job["new"]]))
+            what = "job wall time, s" if name == "wall" else f"job, {name}: CPU s"
+            lines.append(f"| {what} | {o:.2f} | {n:.2f} | {o / n if n else float('nan'):.2f} |")
     lines.append(f"\nload {os.getloadavg()[0]:.2f} at the end")
     print("\n".join(lines))
     return 0
