@@ -1,6 +1,6 @@
 """Pneumatics of the virtual rig: DC-motor-driven syringes, isothermal gas, compliant chambers, a leak.
 
-Pure; the emulator steps it at a fixed physics step (500 per simulated second). Per channel:
+Pure; the emulator steps it at a fixed physics step (``[emulator] physics_dt_s``). Per channel:
 
 - the motor's plunger speed follows ``duty * speed * (1 - p/stall)`` with a first-order lag (the load
   of the gas slows a pushing motor), the plunger stops at both limit switches;
@@ -23,6 +23,8 @@ from dataclasses import dataclass
 import numpy as np
 
 from shared.units import ATMOSPHERE_KPA as ATM_KPA
+
+LIMIT_TOL = 1e-9  # a limit switch is closed within this share of the stroke from its end
 
 
 @dataclass(frozen=True)
@@ -115,7 +117,7 @@ class Pneumatics:
 
     def limit_flags(self) -> tuple[list[bool], list[bool]]:
         """(retracted switch closed, extended switch closed) per channel, as lists."""
-        return [x <= 1e-9 for x in self._pos], [x >= 1.0 - 1e-9 for x in self._pos]
+        return [x <= LIMIT_TOL for x in self._pos], [x >= 1.0 - LIMIT_TOL for x in self._pos]
 
     def limits(self) -> tuple[np.ndarray, np.ndarray]:
         """(retracted switch closed, extended switch closed) per channel."""
