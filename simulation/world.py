@@ -21,6 +21,11 @@ from .mannequin import ChamberSpec, Mannequin, PatchSpec, UVDomain, build_manneq
 from .settling import Settling
 from .skin import SkinModel, SkinParams
 
+# The cable net's Newton caps each node's step at 10 mm and converges linearly near full inflation on its
+# softer variants: variant 12 with every chamber at its limit, from rest, takes 91 iterations, past the
+# skin model's 60 ([simulation] newton_max_iter), which then failed the benchmark's best reachable.
+CABLENET_MIN_NEWTON_ITER = 200
+
 if TYPE_CHECKING:
     from .cablenet import CableNetSkin, ChamberHistory
 
@@ -93,8 +98,8 @@ def cable_net_for(rig: RigConfig) -> "CableNetSkin":
     polygons = [dom.to_xy(np.asarray(c.footprint_uv, np.float64)) for c in rig.chambers]
     variant = draw_variant(s.variant_seed, rig.k)
     return CableNetSkin(grid, build_fields(grid, variant, polygons), variant,
-                        contact_kpa_per_mm=s.contact_stiffness_kpa_per_mm, newton_max_iter=s.newton_max_iter,
-                        residual_rtol=s.residual_rtol)
+                        contact_kpa_per_mm=s.contact_stiffness_kpa_per_mm,
+                        newton_max_iter=max(s.newton_max_iter, CABLENET_MIN_NEWTON_ITER), residual_rtol=s.residual_rtol)
 
 
 def skin_model_for(rig: RigConfig) -> "SkinModel | CableNetSkin":

@@ -153,3 +153,12 @@ def test_a_setpoint_approached_from_below_gives_one_shape_whatever_the_path(rig,
     assert same == (undershoot_kpa > 0)
     with pytest.raises(PlantError, match="undershoot_kpa"):
         SimPlant(rig, nodes=COARSE_NODES, undershoot_kpa=-1.0)
+
+
+def test_a_soft_variant_settles_at_full_inflation_from_rest(rig):
+    # variant 12 at every limit took 91 Newton iterations (linear under the 10 mm step cap) and failed at 60
+    from optimizer_service.model import SkinPredictor
+
+    truth = SkinPredictor.for_plant(rig, variant_rig(rig, 12))
+    state = truth.skin.solve(truth.true_pressure_kpa(rig.max_kpa()), warm=False)
+    assert state.iterations > 60 and np.isfinite(state.nodes_m).all()
