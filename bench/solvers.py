@@ -464,6 +464,32 @@ def cmd_floors(args) -> int:
     return 0
 
 
+def cmd_gap(args) -> int:
+    """At a result, what one Gauss–Newton step on the plant's truth (its Jacobian by differences of
+    ``--h`` kPa) would still gain in D: a gain far above the noise floor that the solver's own prediction
+    did not see says its slope there was wrong, not that the rig could not tell."""
+    from optimizer_service.residual import bounded_gn_step
+
+    model_rig = load_rig(rig_path(args.rig), calibration=True)
+    out = Path(args.out)
+    for case in args.cases:
+        row = json.loads((out / f"solve__{case}.json").read_text())
+        truth = truth_for_row(model_rig, out, row)
+        best = json.loads((out / f"reach__{row['plant']}__{row['body']}.json").read_text())
+        a = np.array(row["a_opt_kpa"])
+        ev = truth.evaluation(a)
+        jac = np.column_stack([(truth.evaluation(a + args.h * e).r - ev.r) / args.h for e in np.eye(len(a))])
+        step, pred = bounded_gn_step(jac, ev.r, model_rig.min_kpa() - a, model_rig.max_kpa() - a,
+                                     np.sqrt((jac ** 2).sum(axis=0)), mu=1e-4)
+        ev2 = truth.evaluation(a + step[: len(a)])
+        last = (row.get("reason") or "")[:60]
+        print(f"{case}: D {ev.D:.2f} mm² at the result, {truth.evaluation(best['a_kpa']).D:.2f} at the best reachable; "
+              f"a truth Gauss-Newton step {np.round(step[: len(a)], 2).tolist()} kPa gains {ev.D - ev2.D:.2f} mm² "
+              f"(mean {ev.mean_err_mm:.3f} -> {ev2.mean_err_mm:.3f} mm, best {best['mean_mm']:.3f}); the solver "
+              f"stopped on: {last}", flush=True)
+    return 0
+
+
 def _fmt(x, spec=".2f"):
     return "—" if x is None else format(x, spec)
 
@@ -648,6 +674,11 @@ def main(argv=None) -> int:
     rs = sub.add_parser("rescore", help="add the D scores to rows written without them")
     rs.add_argument("out", nargs="+")
     rs.add_argument("--rig", default="sim")
+    gp = sub.add_parser("gap", help="what a Gauss-Newton step on the truth would still gain at a result")
+    gp.add_argument("out")
+    gp.add_argument("cases", nargs="+", help="PLANT__TARGET__SOLVER, as the result files are named")
+    gp.add_argument("--rig", default="sim")
+    gp.add_argument("--h", type=float, default=0.1, help="difference step, kPa")
     cs = sub.add_parser("cases", help="every case on one line, a column per solver")
     cs.add_argument("out", nargs="+")
     fl = sub.add_parser("floors", help="reachable targets: the 1.05× bar on the mean error in noise floors of D")
@@ -664,7 +695,7 @@ def main(argv=None) -> int:
     wt.add_argument("out")
     args = p.parse_args(argv)
     return {"make-reach": cmd_make_reach, "run": cmd_run, "table": cmd_table, "rescore": cmd_rescore,
-            "floors": cmd_floors, "cases": cmd_cases, "weight": cmd_weight, "weight-table": cmd_weight_table}[args.cmd](args)
+            "floors": cmd_floors, "cases": cmd_cases, "gap": cmd_gap, "weight": cmd_weight, "weight-table": cmd_weight_table}[args.cmd](args)
 
 
 if __name__ == "__main__":
