@@ -470,8 +470,13 @@ def cmd_gap(args) -> int:
     did not see says its slope there was wrong, not that the rig could not tell."""
     from optimizer_service.residual import bounded_gn_step
 
-    model_rig = load_rig(rig_path(args.rig), calibration=True)
     out = Path(args.out)
+    missing = [c for c in args.cases if not (out / f"solve__{c}.json").exists()]
+    if missing:
+        print(f"bench/solvers.py gap: no result {', '.join(missing)} in {out} (cases are named "
+              "PLANT__TARGET__SOLVER, as its solve__*.json files)", file=sys.stderr)
+        return 2
+    model_rig = load_rig(rig_path(args.rig), calibration=True)
     for case in args.cases:
         row = json.loads((out / f"solve__{case}.json").read_text())
         truth = truth_for_row(model_rig, out, row)
@@ -499,7 +504,9 @@ def _within(r: dict, f: float) -> int | None:
 
 
 def cmd_table(args) -> int:
-    rows = [json.loads(p.read_text()) for d in args.out for p in sorted(Path(d).glob("solve__*.json"))]
+    rows = _rows_or_none(args.out)
+    if rows is None:
+        return 2
     order = list(BUDGET)
     rows.sort(key=lambda r: (r["plant"], not r["body"].startswith("reach"), r["body"], order.index(r["solver"])))
     print("| plant | body | solver | actuations (budget) | best reachable mm | final mean / max mm (plant truth) "
@@ -543,10 +550,20 @@ def cmd_table(args) -> int:
     return 0
 
 
+def _rows_or_none(folders) -> list[dict] | None:
+    rows = [json.loads(p.read_text()) for d in folders for p in sorted(Path(d).glob("solve__*.json"))]
+    if not rows:
+        print(f"bench/solvers.py: no solve__*.json results in {', '.join(map(str, folders))}", file=sys.stderr)
+        return None
+    return rows
+
+
 def cmd_cases(args) -> int:
     """One line per plant and target, a column per solver: actuations, ratio, held ratio (the issue-24 table's
     every case, compact)."""
-    rows = [json.loads(p.read_text()) for d in args.out for p in sorted(Path(d).glob("solve__*.json"))]
+    rows = _rows_or_none(args.out)
+    if rows is None:
+        return 2
     order = [s for s in BUDGET if any(r["solver"] == s for r in rows)]
     cases: dict[tuple[str, str], dict] = {}
     for r in rows:
@@ -642,6 +659,13 @@ def cmd_weight_table(args) -> int:
     return 0
 
 
+def _non_negative(text: str) -> float:
+    x = float(text)
+    if not x >= 0.0:
+        raise argparse.ArgumentTypeError(f"must be >= 0 kPa, got {text}")
+    return x
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="bench/solvers.py", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -660,7 +684,7 @@ def main(argv=None) -> int:
                    help="start no new case after this much wall time (a re-run goes on where it stopped)")
     r.add_argument("--no-history", action="store_true",
                    help="the plants without their pressure hysteresis and drift (use another --out)")
-    r.add_argument("--undershoot", type=float, default=0.0, metavar="KPA",
+    r.add_argument("--undershoot", type=_non_negative, default=0.0, metavar="KPA",
                    help="approach every setpoint from below: a chamber going down passes KPA below it first "
                         "(SimPlant undershoot_kpa; use another --out)")
     r.add_argument("--solvers", default=",".join(BUDGET))
