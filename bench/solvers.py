@@ -580,13 +580,20 @@ def cmd_cases(args) -> int:
     return 0
 
 
+def _after_final(r: dict) -> int:
+    """Actuations a job spent after its running best first came within 1 % of its final error (truth)."""
+    best = np.minimum.accumulate(r["true_errors_mm"])
+    hit = np.flatnonzero(best <= 1.01 * r["true_mean_mm"])
+    return r["actuations"] - (int(hit[0]) + 1 if len(hit) else r["actuations"])
+
+
 def family_table(rows: list[dict], order: list[str]) -> None:
     """One line per solver and target kind over the whole plant family: the issue-24 table."""
     print(f"| targets | solver | cases | median actuations to 1.05× + {ALLOW_MM} mm | reached it | "
-          "median to 1.05× | median actuations used | final ≤ 1.05× | median ratio | worst ratio (case) | median held ratio | held ≤ 1.05 | "
+          "median to 1.05× | median actuations used | median used after the final error was first seen (±1 %) | final ≤ 1.05× | median ratio | worst ratio (case) | median held ratio | held ≤ 1.05 | "
           "median √(D/D best) | worst √(D/D best) | "
           "median scan noise mm (split / two captures) | median rig min | worst rig min |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- | --- |")
     groups = {}
     for r in rows:
         kind = "reachable" if r["body"].startswith("reach") else "bodies"
@@ -602,7 +609,8 @@ def family_table(rows: list[dict], order: list[str]) -> None:
         rig_min = [r["hardware_s"] / 60 for r in rs]
         print(f"| {kind} | {solver} | {len(rs)} ({len({r['plant'] for r in rs})} plants) | {np.median(allow):.1f} | "
               f"{sum(_within(r, 1.05) is not None for r in rs)}/{len(rs)} | {np.median(to105):.1f} | "
-              f"{np.median([r['actuations'] for r in rs]):.1f} | {sum(r['ratio'] <= 1.05 for r in rs)}/{len(rs)} | "
+              f"{np.median([r['actuations'] for r in rs]):.1f} | {np.median([_after_final(r) for r in rs]):.1f} | "
+              f"{sum(r['ratio'] <= 1.05 for r in rs)}/{len(rs)} | "
               f"{np.median([r['ratio'] for r in rs]):.3f} | {worst['ratio']:.3f} ({worst['plant']} {worst['body']}) | "
               f"{_fmt(float(np.median(held)) if held else None, '.3f')} | {sum(h <= 1.05 for h in held)}/{len(held)} | "
               f"{_fmt(float(np.median(rd)) if rd else None, '.3f')} | {_fmt(max(rd) if rd else None, '.3f')} | "
