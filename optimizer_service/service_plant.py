@@ -91,6 +91,7 @@ class ServicePlant(Plant):
         self._fault_text: dict[str, str] = {}  # fault code → the bridge's own message of its last fault event
         self._events_sub = self.session.declare_subscriber(self.keys.bridge_events, self._on_event)
         self.last_state: msg.BridgeState | None = None
+        self._last_setpoint: np.ndarray | None = None  # the last one commanded, for the approach from below
         # the bridge's presence: every loss or return of its liveliness token counts as a change
         self._bridge_present: bool | None = None
         self.bridge_changes = 0
@@ -240,7 +241,10 @@ class ServicePlant(Plant):
                     self.on_wait(f"bridge fault cleared: re-applying {np.round(a_kpa, 3).tolist()} kPa, re-settling "
                                  f"and re-scanning (redo {redos} of {FAULT_REDOS})")
                     fault = None
+                if not recovering:  # after a bridge change the rig starts from rest: already from below
+                    self._approach_from_below(a_kpa, changes)
                 self._command_through_faults(a_kpa, recovering, changes, at)
+                self._last_setpoint = a_kpa.copy()
                 self._take_fault()  # from the accepted command on, a fault spoils this actuation's scan
                 t_cmd = now_ns()
                 state = self._wait_state(
@@ -282,6 +286,20 @@ class ServicePlant(Plant):
                                repeat_points_m=None if again is None else np.asarray(again.points_np(), np.float64),
                                repeat_normals=None if again is None or again.normals is None
                                else np.asarray(again.normals_np(), np.float64))
+
+    def _approach_from_below(self, a_kpa: np.ndarray, changes: int) -> None:
+        """``[jobs] approach_undershoot_kpa``: the chambers going down first pass that far below ``a_kpa`` (a
+        pressure move: the bridge settles there, nothing is scanned), so every setpoint is reached rising."""
+        u = self.cfg.approach_undershoot_kpa
+        last = self._last_setpoint
+        if u <= 0 or last is None or not np.any(a_kpa < last - 1e-9):
+            return
+        via = np.where(a_kpa < last - 1e-9, np.maximum(a_kpa - u, self.rig.min_kpa()), a_kpa)
+        at = f"at {np.round(via, 3).tolist()} kPa (approaching {np.round(a_kpa, 3).tolist()} from below)"
+        self._command_through_faults(via, False, changes, at)
+        t_cmd = now_ns()
+        self._wait_state(lambda s: s.stamp_ns >= t_cmd and s.settled and np.allclose(s.setpoint_kpa, via, atol=1e-6),
+                         self.cfg.settle_timeout_s, f"the bridge to settle {at}", changes)
 
     def _command_through_faults(self, a_kpa: np.ndarray, recovering: bool, changes: int, at: str) -> None:
         """Command ``a_kpa`` (again, after a bridge change); a refusal because the bridge is in a fault that

@@ -29,15 +29,16 @@ class SimPlant(Plant):
     """In-process simulated rig. ``nodes`` overrides the skin resolution (coarse meshes for tests);
     ``plant_rig`` (a RigConfig or a path) gives the physics, sensors and camera pose a rig file of their own.
 
-    ``undershoot_kpa`` > 0: every setpoint is approached from below, as one drives an actuator with play:
-    a chamber whose pressure goes down passes this far below its new setpoint first (not below zero), so
-    its bladders always end on the rising branch of their hysteresis (only a plant with hysteresis,
-    ``simulation.cablenet``, answers differently). Not yet a rig option: ``bench/solvers.py --undershoot``.
+    ``undershoot_kpa`` (default the rig's ``[jobs] approach_undershoot_kpa``, as ``ServicePlant`` does) > 0:
+    every setpoint is approached from below, as one drives an actuator with play: a chamber whose pressure
+    goes down passes this far below its new setpoint first (not below its lower limit), so its bladders
+    always end on the rising branch of their hysteresis (only a plant with hysteresis,
+    ``simulation.cablenet``, answers differently).
     """
 
     def __init__(self, rig: RigConfig, *, seed: int | None = None, nodes: int | None = None,
                  scanner_normals: bool = False, plant_rig: RigConfig | str | None = None,
-                 undershoot_kpa: float = 0.0) -> None:
+                 undershoot_kpa: float | None = None) -> None:
         from optimizer_service.model import sensor_map
         from scanner_service.processing import process_cloud
         from shared.config import load_rig
@@ -63,6 +64,8 @@ class SimPlant(Plant):
         self.seed = rig.simulation.seed if seed is None else int(seed)
         self.skin = skin_model_for(physics)
         self.history = chamber_history_for(physics)  # the plant's hysteresis and drift, if it has any
+        if undershoot_kpa is None:
+            undershoot_kpa = rig.jobs.approach_undershoot_kpa
         if not undershoot_kpa >= 0.0:
             raise PlantError(f"undershoot_kpa must be >= 0, got {undershoot_kpa!r}")
         self.undershoot_kpa = float(undershoot_kpa)
@@ -88,7 +91,8 @@ class SimPlant(Plant):
         if self.history is not None:
             if self.undershoot_kpa > 0 and self._last_kpa is not None and np.any(a_kpa < self._last_kpa):
                 # the chambers going down pass below their setpoint first (a pressure move, no settling or scan)
-                via = np.where(a_kpa < self._last_kpa, np.maximum(a_kpa - self.undershoot_kpa, 0.0), a_kpa)
+                via = np.where(a_kpa < self._last_kpa, np.maximum(a_kpa - self.undershoot_kpa, self.rig.min_kpa()),
+                               a_kpa)
                 self.history.apply((via - self.offset_kpa) / self.gain)
             true_kpa = self.history.apply(true_kpa)
         self._last_kpa = a_kpa.copy()

@@ -439,6 +439,10 @@ class JobsConfig(Section):
                                         "however it ends; empty: vent to atmosphere", max_length=64)] = []
     rest_timeout_s: Annotated[float, _m("how long the end of a job waits for the rig to reach its rest", gt=0.0)] = 30.0
     rest_tol_kpa: Annotated[float, _m("a chamber within this of its rest pressure counts as at rest", gt=0.0)] = 0.3
+    approach_undershoot_kpa: Annotated[float, _m(
+        "approach every setpoint from below: a chamber whose pressure goes down first passes this far below its "
+        "new setpoint (never below its min_kpa), so bladders with hysteresis end on one branch of it; 0: off",
+        ge=0.0, le=5.0)] = 0.0
     refit_calibration: Annotated[bool, _m("after each job, refit the skin model's calibration with the job's log "
                                           "(mannequin calibrate's data plus the job's; adopted only when it predicts "
                                           "the held-out actuations better)")] = False

@@ -236,3 +236,16 @@ def test_an_estop_fails_the_actuation_saying_who_engaged_it_and_why(plant):
     # and while waiting for the bridge to settle (the plant's own wait, not the fixture's stand-in)
     with pytest.raises(RigFault, match=r"bridge went into estop while waiting for a state \(emergency stop engaged by operator: hand in the rig\)$"):
         ServicePlant._wait_state(plant, lambda s: True, 1.0, "a state")
+
+
+@pytest.mark.parametrize("undershoot_kpa", [1.0, 0.0])
+def test_with_an_undershoot_a_chamber_going_down_passes_below_its_setpoint_first(plant, undershoot_kpa):
+    plant.cfg = msgspec.structs.replace(plant.cfg, approach_undershoot_kpa=undershoot_kpa)
+    commands = []
+    plant.command = lambda a: commands.append(np.asarray(a).tolist())
+    plant._settled_scan = lambda after_ns: plant.frame
+    b = np.array([1.5, 3.0, 0.0, 0.2])  # chest and belly go down, the upper waist up, the lower waist stays
+    plant._actuate(A)  # the first: nothing to approach from
+    plant._actuate(b)
+    via = [[0.5, 3.0, 0.0, 0.0]] if undershoot_kpa else []  # 1 kPa below, never below the chambers' 0 kPa
+    assert commands == [A.tolist()] + via + [b.tolist()]
