@@ -144,7 +144,7 @@ def held_kpa(sim: SimPlant, a_opt) -> np.ndarray:
     if sim.history is None:
         return a_opt
     sim.history.apply(np.zeros_like(a_opt))  # vented: every chamber at atmosphere
-    acting = sim.history.apply((a_opt - sim.offset_kpa) / sim.gain)
+    acting = sim.history.apply(sim.true_pressure_kpa(a_opt))
     return sim.gain * acting + sim.offset_kpa
 
 

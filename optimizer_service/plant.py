@@ -90,6 +90,20 @@ class Plant:
     def _actuate(self, a_kpa: np.ndarray) -> Measurement:
         raise NotImplementedError
 
+    # A chamber goes down when its setpoint falls by more than this: float round-off is not a move.
+    DOWN_KPA = 1e-9
+
+    def _approach_point(self, a_kpa: np.ndarray, last_kpa: np.ndarray | None, undershoot_kpa: float) -> np.ndarray | None:
+        """Where ``a_kpa`` approached from below passes first (``[jobs] approach_undershoot_kpa``): every
+        chamber going down from ``last_kpa`` ``undershoot_kpa`` below its new setpoint, never below its lower
+        limit, the others at their setpoint; None when nothing needs it (off, no last setpoint, none goes down)."""
+        if undershoot_kpa <= 0 or last_kpa is None:
+            return None
+        down = a_kpa < last_kpa - self.DOWN_KPA
+        if not np.any(down):
+            return None
+        return np.where(down, np.maximum(a_kpa - undershoot_kpa, self.min_kpa), a_kpa)
+
     def close(self) -> None:
         """Release whatever the plant holds (a session, a device); the base holds nothing."""
 

@@ -290,11 +290,9 @@ class ServicePlant(Plant):
     def _approach_from_below(self, a_kpa: np.ndarray, changes: int) -> None:
         """``[jobs] approach_undershoot_kpa``: the chambers going down first pass that far below ``a_kpa`` (a
         pressure move: the bridge settles there, nothing is scanned), so every setpoint is reached rising."""
-        u = self.cfg.approach_undershoot_kpa
-        last = self._last_setpoint
-        if u <= 0 or last is None or not np.any(a_kpa < last - 1e-9):
+        via = self._approach_point(a_kpa, self._last_setpoint, self.cfg.approach_undershoot_kpa)
+        if via is None:
             return
-        via = np.where(a_kpa < last - 1e-9, np.maximum(a_kpa - u, self.rig.min_kpa()), a_kpa)
         at = f"at {np.round(via, 3).tolist()} kPa (approaching {np.round(a_kpa, 3).tolist()} from below)"
         self._command_through_faults(via, False, changes, at)
         t_cmd = now_ns()

@@ -84,16 +84,19 @@ class SimPlant(Plant):
         self.last_state = state
         return state.nodes_m, state.triangles
 
+    def true_pressure_kpa(self, a_kpa) -> np.ndarray:
+        """The chambers' true pressure at measured setpoint ``a_kpa``: the bridge regulates the pressure its
+        sensors read through the model rig's calibration, the plant's sensors follow their own."""
+        return (np.asarray(a_kpa, np.float64) - self.offset_kpa) / self.gain
+
     def _actuate(self, a_kpa: np.ndarray) -> Measurement:
         from simulation.skin import SkinSolveError
 
-        true_kpa = (a_kpa - self.offset_kpa) / self.gain  # the bridge regulates the measured pressure to a
+        true_kpa = self.true_pressure_kpa(a_kpa)
         if self.history is not None:
-            if self.undershoot_kpa > 0 and self._last_kpa is not None and np.any(a_kpa < self._last_kpa):
-                # the chambers going down pass below their setpoint first (a pressure move, no settling or scan)
-                via = np.where(a_kpa < self._last_kpa, np.maximum(a_kpa - self.undershoot_kpa, self.rig.min_kpa()),
-                               a_kpa)
-                self.history.apply((via - self.offset_kpa) / self.gain)
+            via = self._approach_point(a_kpa, self._last_kpa, self.undershoot_kpa)
+            if via is not None:  # the chambers going down pass below their setpoint first (no settling or scan)
+                self.history.apply(self.true_pressure_kpa(via))
             true_kpa = self.history.apply(true_kpa)
         self._last_kpa = a_kpa.copy()
         try:
