@@ -384,8 +384,24 @@ def cmd_run(args) -> int:
     return 0
 
 
-def truth_for_row(model_rig, out: Path, row: dict) -> Truth:
-    """The truth a result row was scored on (its plant, target and pose mode), built again."""
+def truth_for_row(model_rig, out: Path, row: dict, cache: dict | None = None) -> Truth:
+    """The truth a result row was scored on (its plant, target and pose mode), built again; with ``cache``,
+    once per plant, target and pose mode (the solvers of one case share it)."""
+    key = (str(out), row["plant"], row["body"], row["pose_mode"])
+    if cache is not None and key in cache:
+        return cache[key]
+    truth = _build_truth(model_rig, out, row)
+    if cache is not None:
+        cache[key] = truth
+    return truth
+
+
+def best_for_row(out: Path, row: dict) -> dict:
+    """The best reachable row of a result's plant and target."""
+    return json.loads((out / f"reach__{row['plant']}__{row['body']}.json").read_text())
+
+
+def _build_truth(model_rig, out: Path, row: dict) -> Truth:
     plant = row["plant"]
     plant_rig = (variant_rig(model_rig, int(plant.split("-", 1)[1])) if plant.startswith("cablenet-")
                  else load_rig(rig_path(plant)))
@@ -401,14 +417,15 @@ def truth_for_row(model_rig, out: Path, row: dict) -> Truth:
 def cmd_rescore(args) -> int:
     """Add the D scores (``d_scores``) to result rows written before they were recorded."""
     model_rig = load_rig(rig_path(args.rig), calibration=True)
+    truths: dict = {}  # one truth per plant, target and pose mode
     for d in args.out:
         out = Path(d)
         for path in sorted(out.glob("solve__*.json")):
             row = json.loads(path.read_text())
             if "ratio_D" in row:
                 continue
-            truth = truth_for_row(model_rig, out, row)
-            best = json.loads((out / f"reach__{row['plant']}__{row['body']}.json").read_text())
+            truth = truth_for_row(model_rig, out, row, truths)
+            best = best_for_row(out, row)
             row.update(d_scores(truth, row["a_opt_kpa"], best))
             path.write_text(json.dumps(row, indent=1))
             print(f"{path.name}: √(D/D_best) {row['ratio_D']:.3f} (mean-error ratio {row['ratio']:.3f})", flush=True)
@@ -425,6 +442,7 @@ def cmd_floors(args) -> int:
     from optimizer_service.residual import noise_floor_mm2
 
     model_rig = load_rig(rig_path(args.rig), calibration=True)
+    truths: dict = {}  # one truth per plant, target and pose mode
     print("| plant | target | solver | ratio (mean error) | √(D/D best) | D − D best at the result mm² | "
           "D − D best at 1.05× mm² | noise floor split / two captures mm² | the 1.05× bar in split floors |")
     print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
@@ -435,8 +453,8 @@ def cmd_floors(args) -> int:
             row = json.loads(path.read_text())
             if row["solver"] not in args.solvers.split(","):
                 continue
-            truth = truth_for_row(model_rig, out, row)
-            best = json.loads((out / f"reach__{row['plant']}__{row['body']}.json").read_text())
+            truth = truth_for_row(model_rig, out, row, truths)
+            best = best_for_row(out, row)
             a_best, a_opt = np.array(best["a_kpa"]), np.array(row["a_opt_kpa"])
             ev_best = truth.evaluation(a_best)
             bar_mm = 1.05 * ev_best.mean_err_mm
@@ -477,10 +495,11 @@ def cmd_gap(args) -> int:
               "PLANT__TARGET__SOLVER, as its solve__*.json files)", file=sys.stderr)
         return 2
     model_rig = load_rig(rig_path(args.rig), calibration=True)
+    truths: dict = {}  # one truth per plant, target and pose mode
     for case in args.cases:
         row = json.loads((out / f"solve__{case}.json").read_text())
-        truth = truth_for_row(model_rig, out, row)
-        best = json.loads((out / f"reach__{row['plant']}__{row['body']}.json").read_text())
+        truth = truth_for_row(model_rig, out, row, truths)
+        best = best_for_row(out, row)
         a = np.array(row["a_opt_kpa"])
         ev = truth.evaluation(a)
         jac = np.column_stack([(truth.evaluation(a + args.h * e).r - ev.r) / args.h for e in np.eye(len(a))])
