@@ -176,6 +176,7 @@ class ScannerService:
                  rate_achieved_hz=round(self._meter.rate_hz(), 3),
                  drops=self._slot.dropped + c["source_skipped"], frame_id="mannequin" if self.cfg.apply_extrinsic
                  else "scanner", idle_ticks=getattr(self.source, "idle_ticks", 0))
+        c["watched"] = self._watched()  # now, not as of the last frame: a watched source may be idle for long
         return c
 
     def _event(self, kind: str, code: str, message: str, severity: str = "info") -> None:

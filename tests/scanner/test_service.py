@@ -284,6 +284,9 @@ def test_watch_source_publishes_each_new_scan_once(router, session, tmp_path):
         scanner = start(mannequin("scanner", "--rig", str(rig_path), "--connect", router, "--watch", str(inbox)),
                         "scanner", tmp_path, r"mannequin scanner: ready")
         procs.append(scanner)
+        # each file is published once: one that comes before the scanner's publisher sees the subscriber
+        # is processed for nobody (counted "unwatched") and never sent again
+        wait_until(lambda: client.status(session, keys).info["watched"], 10, "the scanner to see the cloud subscriber")
         before = time.time_ns()
         save_point_cloud(inbox / "export_001.ply", VirtualScanner(rig.scanner).scan_mesh(mesh))
         r = client.capture(session, keys, before, timeout_s=10)
