@@ -158,9 +158,10 @@ def main(argv: list[str] | None = None) -> int:
         if router is not None:
             router.close()
     report(names, rig.name, health, routers=routers)
-    from optimizer_service.calibration.store import file_summary  # the calibration beside this rig file: age, error
+    from optimizer_service.calibration.store import file_summary  # the model beside this rig file: age, errors, data
 
-    print(f"  {file_summary(rig, args.rig)}")
+    for line in file_summary(rig, args.rig).splitlines():
+        print(f"  {line}")
     if not names:
         print("mannequin status: no service answered; start the stack with `mannequin up`", file=sys.stderr)
         return 1

@@ -445,7 +445,11 @@ class JobsConfig(Section):
         ge=0.0, le=5.0)] = 0.0
     refit_calibration: Annotated[bool, _m("after each job, refit the skin model's calibration with the job's log "
                                           "(mannequin calibrate's data plus the job's; adopted only when it predicts "
-                                          "the held-out actuations better)")] = False
+                                          "the held-out actuations better); skipped while a learned correction is "
+                                          "in use (refit_correction relearns that)")] = False
+    refit_correction: Annotated[bool, _m("after each job, relearn the skin model's learned correction (mannequin "
+                                         "calibrate --correction) with the job's settled scans; adopted only when it "
+                                         "predicts the held-out actuations better, else the one in use stays")] = True
 
 
 class Calibration(Section):

@@ -105,6 +105,7 @@ class OptimizerService:
         self.job: Job | None = None
         self.thread: threading.Thread | None = None
         self._published: str | None = None  # id of the last job whose result was published
+        self._refit_lock = threading.Lock()
         self.rejected = 0
         # who is present, kept from liveliness as it changes: a submit needs no second of listening
         self.present: set[str] = set()
@@ -253,8 +254,9 @@ class OptimizerService:
             note = lambda text: self._job_event(spec.job_id, text)  # noqa: E731
             if resume:  # everything the replay needs comes from the run folder (its rig.json, not ours)
                 job = Job.from_run_folder(run, self.rig, plant, on_progress=publish, on_note=note)
-            else:
-                job = Job(self.rig, spec, target, run, plant, on_progress=publish, on_note=note)
+            else:  # it plans on the run folder's copy of the learned correction, as a resume of it will
+                rig = msgspec.structs.replace(self.rig, correction_file=run.rig().correction_file)
+                job = Job(rig, spec, target, run, plant, on_progress=publish, on_note=note)
             plant.on_wait = lambda why: job.note(why or "resumed")  # pauses (and their end) show in the status
             plant.should_stop = lambda: job.cancelled
         except BaseException:
@@ -305,13 +307,37 @@ class OptimizerService:
               f"{': ' + result.reason if result.reason else ''}", flush=True)
         try:
             scanned = not (job.spec.open_loop and not job.spec.verify_scan)  # an unscanned open loop measured nothing
-            if job.rig.jobs.refit_calibration and self.rig_path is not None and result.actuations and scanned:
-                from optimizer_service.calibration.store import refit_after_job  # opt-in ([jobs] refit_calibration): the next job plans on it
-
-                refit_after_job(job.rig, self.rig_path, job.run_folder.path,
-                                progress=lambda text: print(f"mannequin optimizer: {text}", flush=True))
+            if self.rig_path is not None and result.actuations and scanned:
+                self._refit(job)
         finally:
             release_job(job)
+
+    def _refit(self, job: Job) -> None:
+        """After a job (its result is out: the next job may already run), relearn the rig's model with the job's
+        settled scans: the learned correction when one is in use ([jobs] refit_correction, on by default), else
+        the parameters ([jobs] refit_calibration, opt-in). Either is adopted only when it predicts held-out
+        actuations better; the next job plans on what is beside the rig file then."""
+        from optimizer_service.calibration.store import current
+
+        say = lambda text: print(f"mannequin optimizer: {text}", flush=True)  # noqa: E731
+        with self._refit_lock:  # one refit at a time writes the files beside the rig
+            try:
+                now, _ = current(job.rig, self.rig_path)  # the model as it is now (a calibrate since the job started)
+            except ConfigError as exc:
+                say(f"no refit: {exc}")
+                return
+            if now.correction_file:
+                if job.rig.jobs.refit_correction:
+                    from optimizer_service.calibration.learned import refit_correction_after_job
+
+                    refit_correction_after_job(now, self.rig_path, job.run_folder.path, progress=say)
+                if job.rig.jobs.refit_calibration:
+                    say("parameter refit skipped: a learned correction is in use, and a new calibration would "
+                        "leave it behind (mannequin calibrate --correction relearns both)")
+            elif job.rig.jobs.refit_calibration:
+                from optimizer_service.calibration.store import refit_after_job
+
+                refit_after_job(now, self.rig_path, job.run_folder.path, progress=say)
 
     def status(self) -> msg.ServiceStatus:
         info = {"run_root": str(self.run_root), "rejected": self.rejected}

@@ -1,15 +1,28 @@
 """Learn the skin model's remaining error from calibration shots (``skinmodel.learned``), validate it on held-out
-actuations, and keep the model in use unless the new one predicts them better."""
+actuations, and keep the model in use unless the new one predicts them better; relearn it after each job with the
+job's settled scans added (``refit_correction_after_job``).
+
+Beside the rig file: ``<rig stem>.correction.npz`` (the correction) and ``<rig stem>.correction.shots.npz`` (the
+actuations it was learned and validated on, with the physics' samples there, so that a refit solves the physics
+only at the job's new actuations)."""
 
 from __future__ import annotations
 
+import io
 import time
 from dataclasses import dataclass
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
+from shared.config import correction_path
+from shared.errors import MannequinError
+from shared.files import write_atomic
 from shared.units import MM_PER_M
-from optimizer_service.calibration.fit import CalibrationError, Shot, mean_error_mm
+from optimizer_service.calibration.fit import CalibrationError, Shot, check_shot, mean_error_mm, shots_from_run, split_runs
+from optimizer_service.calibration.store import MAX_JOB_SHOTS, is_job_shot
 from optimizer_service.skinmodel.learned import DEFAULT_KIND, Correction, CorrectionError, learn, load_correction, model_key, save_correction
 
 
@@ -78,15 +91,11 @@ def learn_beside(rig, rig_path, fit_shots: list[Shot], heldout: list[Shot], *, k
     the shots, validate it on ``heldout`` against the correction beside ``rig_path`` when that one applies to this
     model (else against the physics alone), and write it there (``<rig stem>.correction.npz``, atomically) only
     when it predicts them better. One physics solve per shot."""
-    from datetime import datetime, timezone
-
-    from optimizer_service.calibration.fit import facing_samples
-    from optimizer_service.skinmodel.predictor import SkinPredictor, calibrated_rig
-    from simulation.world import mannequin_for
+    from optimizer_service.skinmodel.predictor import SkinPredictor
 
     say = progress or (lambda s: None)
     physics = SkinPredictor.for_rig(rig)
-    mask = facing_samples(rig, mannequin_for(calibrated_rig(rig)))
+    mask = counted_samples(rig)
     try:
         current, note = load_correction(rig)
     except CorrectionError as exc:  # unreadable: the new one, if better than the physics, replaces it
@@ -96,8 +105,7 @@ def learn_beside(rig, rig_path, fit_shots: list[Shot], heldout: list[Shot], *, k
     t0 = time.process_time()
     fit_m, held_m = physics_points(physics, fit_shots), physics_points(physics, heldout)
     solve_s = time.process_time() - t0
-    meta = {"model": model_key(rig), "kind": kind, "plant": plant,
-            "created": datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")}
+    meta = {"model": model_key(rig), "kind": kind, "plant": plant, "created": _now()}
     res = fit_correction(fit_shots, heldout, fit_m, held_m, mask, rig.min_kpa(), rig.max_kpa(), kind=kind,
                          current=current, meta=meta)
     what = "the correction in use" if current is not None else "the physics alone"
@@ -105,8 +113,163 @@ def learn_beside(rig, rig_path, fit_shots: list[Shot], heldout: list[Shot], *, k
         f"physics solves {solve_s:.0f} s): held-out error {res.heldout_physics_mm:.3f} mm physics alone → "
         f"{res.heldout_after_mm:.3f} mm corrected" + (f", {res.heldout_current_mm:.3f} mm {what}" if current else ""))
     if res.adopt:
+        save_correction_shots(rig_path, fit_shots, heldout, fit_m, held_m, meta["model"])
         say(f"wrote {save_correction(rig_path, res.correction)}: the model plans on it from the next job")
     else:
         say(f"learned correction not adopted: {res.heldout_after_mm:.3f} mm is not below {res.heldout_current_mm:.3f} mm "
             f"of {what}")
     return res
+
+
+def _now() -> str:
+    return datetime.now(timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ")
+
+
+def counted_samples(rig) -> np.ndarray:
+    """(n,) bool: the samples a correction is learned and scored on (where the core faces the scanner)."""
+    from optimizer_service.calibration.fit import facing_samples
+    from optimizer_service.skinmodel.predictor import calibrated_rig
+    from simulation.world import mannequin_for
+
+    return facing_samples(rig, mannequin_for(calibrated_rig(rig)))
+
+
+# ---- the data a correction was learned on, beside it ------------------------------------------------------
+
+def correction_shots_path(rig_path: str | Path) -> Path:
+    """``<rig stem>.correction.shots.npz``: the actuations the correction beside the rig file was learned and
+    validated on, with the physics' samples at each."""
+    return correction_path(rig_path).with_suffix(".shots.npz")
+
+
+@dataclass
+class CorrectionData:
+    """What a correction was learned (``fit``) and validated (``heldout``) on, the physics' samples (N, n, 3) m at
+    each, and the model (``model_key``) those samples are of."""
+
+    fit: list[Shot]
+    heldout: list[Shot]
+    fit_physics_m: np.ndarray
+    held_physics_m: np.ndarray
+    model: str
+
+
+def save_correction_shots(rig_path, fit_shots: list[Shot], heldout: list[Shot], fit_physics_m, held_physics_m,
+                          model: str) -> Path:
+    """Keep the correction's data beside it (atomically)."""
+    shots = list(fit_shots) + list(heldout)
+    buf = io.BytesIO()
+    np.savez_compressed(buf, pressure_kpa=np.array([s.pressure_kpa for s in shots], np.float64),
+                        points_m=np.array([s.points_m for s in shots], np.float64),
+                        physics_m=np.concatenate([np.asarray(fit_physics_m, np.float64).reshape(len(fit_shots), -1, 3),
+                                                  np.asarray(held_physics_m, np.float64).reshape(len(heldout), -1, 3)]),
+                        heldout=np.array([False] * len(fit_shots) + [True] * len(heldout)),
+                        source=np.array([s.source for s in shots], dtype=str), model=np.array(model))
+    path = correction_shots_path(rig_path)
+    write_atomic(path, buf.getvalue())
+    return path
+
+
+def load_correction_shots(rig, rig_path) -> CorrectionData | None:
+    """The data kept beside the rig's correction; None when there is none. A file that does not read, or holds
+    shots this rig cannot have measured, raises CalibrationError naming it."""
+    path = correction_shots_path(rig_path)
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            p, pts, phys, held = z["pressure_kpa"], z["points_m"], z["physics_m"], z["heldout"]
+            src, model = z["source"], str(z["model"])
+    except (OSError, ValueError, KeyError) as exc:
+        raise CalibrationError(f"{path}: unreadable: {exc}") from None
+    n = int(np.prod(rig.roi.sample_grid))
+    if not (len(p) == len(pts) == len(phys) == len(held) == len(src)) or phys.shape[1:] != (n, 3) \
+            or not np.all(np.isfinite(phys)):
+        raise CalibrationError(f"{path}: arrays of inconsistent shape or not finite")
+    shots = [Shot(p[i], pts[i], str(src[i])) for i in range(len(p))]
+    for s in shots:
+        check_shot(rig, s, n)
+    held = held.astype(bool)
+    return CorrectionData([s for s, h in zip(shots, held) if not h], [s for s, h in zip(shots, held) if h],
+                          phys[~held], phys[held], model)
+
+
+# ---- the refit after a job --------------------------------------------------------------------------------
+
+def _recent(shots: list[Shot], physics_m: np.ndarray, most: int) -> tuple[list[Shot], np.ndarray]:
+    """The designed shots and at most ``most`` of the latest jobs' (the oldest jobs' go first)."""
+    designed = [i for i, s in enumerate(shots) if not is_job_shot(s)]
+    jobs = [i for i, s in enumerate(shots) if is_job_shot(s)][-most:] if most > 0 else []
+    keep = designed + jobs
+    return [shots[i] for i in keep], physics_m[keep].reshape(len(keep), *physics_m.shape[1:])
+
+
+def refit_correction_after_job(rig, rig_path: str | Path, run_dir: str | Path, *,
+                               progress: Callable[[str], None] | None = None) -> dict:
+    """Relearn the rig's learned correction with a finished job's settled scans added to the data it was learned
+    on (every third of the job's held out with the correction's own held-out actuations); adopt it only when it
+    predicts them better than the correction in use, else keep that one.
+
+    ``rig``: the rig as it is now (``load_rig(path, calibration=True)``: its correction file is the one in use).
+    Solves the physics only at the job's actuations (the rest are kept beside the correction). Returns the
+    report's ``refit_correction`` entry, also written into the job's result.json; never raises for refused
+    data or a failed fit: the entry says why and the correction in use is untouched.
+    """
+    from optimizer_service.jobs.runlog import RunFolder
+    from optimizer_service.skinmodel.predictor import SkinPredictor
+
+    say = progress or (lambda s: None)
+    t0, c0 = time.perf_counter(), time.thread_time()
+    run = RunFolder(run_dir)
+    entry: dict = {"adopted": False, "correction": str(correction_path(rig_path))}
+    try:
+        try:
+            current, note = load_correction(rig)
+        except CorrectionError as exc:
+            raise CalibrationError(str(exc)) from None
+        if current is None:
+            raise CalibrationError(note or "no learned correction in use (mannequin calibrate --correction)")
+        kept = load_correction_shots(rig, rig_path)
+        if kept is None or kept.model != model_key(rig):
+            raise CalibrationError(f"{correction_shots_path(rig_path)}: "
+                                   + ("missing" if kept is None else "kept for another model of the rig")
+                                   + " (mannequin calibrate --correction keeps the data a refit starts from)")
+        job = shots_from_run(rig, run_dir, int(np.prod(rig.roi.sample_grid)))
+        if not job:
+            raise CalibrationError(f"{run.path.name} holds no scanned actuation")
+        job_m = physics_points(SkinPredictor.for_rig(rig), job)
+        order = list(range(len(job)))
+        jf, jh = split_runs(order)
+        fit_shots, fit_m = _recent(kept.fit + [job[i] for i in jf],
+                                   np.concatenate([kept.fit_physics_m, job_m[jf]]), MAX_JOB_SHOTS)
+        held, held_m = _recent(kept.heldout + [job[i] for i in jh],
+                               np.concatenate([kept.held_physics_m, job_m[jh]]), MAX_JOB_SHOTS)
+        say(f"correction refit: {len(fit_shots)} actuations to learn from ({len(jf)} from {run.path.name}), "
+            f"{len(held)} held out")
+        meta = dict(current.meta, created=_now(), runs=[*current.meta.get("runs", []), str(run_dir)][-MAX_JOB_SHOTS:],
+                    from_jobs=sum(is_job_shot(s) for s in fit_shots))
+        res = fit_correction(fit_shots, held, fit_m, held_m, counted_samples(rig), rig.min_kpa(), rig.max_kpa(),
+                             kind=current.kind, current=current, meta=meta)
+        entry.update(heldout_in_use_mm=res.heldout_current_mm, heldout_refit_mm=res.heldout_after_mm,
+                     heldout_physics_mm=res.heldout_physics_mm, actuations_fit=len(fit_shots),
+                     actuations_heldout=len(held), from_job=len(job), adopted=res.adopt)
+        if res.adopt:
+            save_correction_shots(rig_path, fit_shots, held, fit_m, held_m, kept.model)
+            save_correction(rig_path, res.correction)
+            entry["why"] = (f"held-out error {res.heldout_current_mm:.3f} → {res.heldout_after_mm:.3f} mm: "
+                            "the next job plans on the relearned correction")
+        else:
+            entry["why"] = (f"not adopted: held-out error {res.heldout_after_mm:.3f} mm is not below "
+                            f"{res.heldout_current_mm:.3f} mm of the correction in use")
+    except MannequinError as exc:  # CalibrationError, a run folder that does not read, a model that fails
+        entry["why"] = f"not refitted: {exc}"
+    except Exception as exc:  # a bug must not take the job service's thread down: the entry says what happened
+        entry["why"] = f"not refitted: internal error: {type(exc).__name__}: {exc}"
+    entry["wall_s"], entry["cpu_s"] = time.perf_counter() - t0, time.thread_time() - c0
+    try:
+        result = run.result() or {}
+        run.write_result(result | {"refit_correction": entry})
+    except (MannequinError, OSError) as exc:
+        entry["why"] += f" (result.json not updated: {exc})"
+    say(f"correction refit: {entry['why']} ({entry['wall_s']:.1f} s)")
+    return entry

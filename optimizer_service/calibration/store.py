@@ -5,7 +5,6 @@ refit after a job (keeps the previous calibration unless the held-out error impr
 from __future__ import annotations
 
 import math
-import os
 import time
 from datetime import datetime, timezone
 from pathlib import Path
@@ -16,6 +15,7 @@ import numpy as np
 
 from shared.config import Calibration, RigConfig, calibration_path
 from shared.errors import MannequinError
+from shared.files import atomic_path, write_atomic
 from optimizer_service.calibration.fit import CANDIDATES, CalibrationError, Fit, GROUPS, Shot, check_shot, facing_samples, fit, heldout_error_of, shots_from_run, split_runs
 
 # ---- writing -------------------------------------------------------------------------------------------
@@ -38,22 +38,12 @@ def _toml_value(v) -> str:
 def calibration_toml(cal: Calibration) -> str:
     """The calibration as TOML text (flat keys, then the two tables)."""
     d = msgspec.to_builtins(cal)
-    lines = ["# written by `mannequin calibrate` (optimizer_service/calibration.py); loaded with its rig file", ""]
+    lines = ["# written by `mannequin calibrate` (optimizer_service/calibration/); loaded with its rig file", ""]
     tables = {k: d.pop(k) for k in ("uncertainty", "conditioning")}
     lines += [f"{k} = {_toml_value(v)}" for k, v in d.items()]
     for name, table in tables.items():
         lines += ["", f"[{name}]"] + [f"{_toml_value(k)} = {_toml_value(v)}" for k, v in table.items()]
     return "\n".join(lines) + "\n"
-
-
-def write_atomic(path: Path, data: bytes) -> None:
-    """Write via a temporary file, fsync, rename: a reader sees the old file or the new one, never half."""
-    tmp = path.with_name(f".{path.name}.tmp")
-    with open(tmp, "wb") as f:
-        f.write(data)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def write_calibration(rig_path: str | Path, cal: Calibration) -> Path:
@@ -85,10 +75,11 @@ def error_figure(result: Fit, rig: RigConfig, path: Path) -> None:
     axes[0].set_ylabel("v")
     fig.colorbar(im, ax=axes, label="held-out prediction error per sample, mm")
     fig.suptitle(f"rig {rig.name!r}: skin model vs measured samples ({result.calibration.actuations_heldout} held out)")
-    tmp = path.with_name(f".{path.stem}.tmp.png")
-    fig.savefig(tmp, dpi=90)
-    plt.close(fig)
-    os.replace(tmp, path)
+    try:
+        with atomic_path(path) as tmp:
+            fig.savefig(tmp, dpi=90)
+    finally:
+        plt.close(fig)
 
 
 def summary(rig: RigConfig, now: datetime | None = None) -> str:
@@ -107,14 +98,17 @@ def summary(rig: RigConfig, now: datetime | None = None) -> str:
 
 
 def file_summary(rig: RigConfig, rig_path: str | Path | None) -> str:
-    """:func:`summary` of the calibration beside ``rig_path`` as it is now; one that does not load is named."""
+    """:func:`summary` of the calibration beside ``rig_path`` as it is now, and a line on the learned correction
+    beside it (``correction_summary``); one that does not load is named."""
     from shared.errors import ConfigError
+
+    from optimizer_service.skinmodel.learned import correction_summary
 
     try:
         now, _ = current(rig, rig_path)
     except ConfigError as exc:
         return f"model: {exc}"
-    return summary(now)
+    return f"{summary(now)}\n{correction_summary(now)}"
 
 
 def current(rig: RigConfig, rig_path: str | Path | None) -> tuple[RigConfig, str]:
@@ -174,7 +168,7 @@ def load_shots(rig: RigConfig, rig_path: str | Path) -> tuple[list[Shot], list[S
     return [s for s, h in zip(shots, held) if not h], [s for s, h in zip(shots, held) if h]
 
 
-def _is_job_shot(s: Shot) -> bool:
+def is_job_shot(s: Shot) -> bool:
     return " actuation " in s.source and not s.source.startswith(("fit ", "held-out "))
 
 
@@ -212,7 +206,7 @@ def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *
         old_fit, old_held = load_shots(rig, rig_path)
         jf, jh = split_runs(job)
         # the oldest jobs' shots go first once there are too many (the designed sequence stays)
-        kept_fit = [s for s in old_fit if not _is_job_shot(s)] + [s for s in old_fit if _is_job_shot(s)][-MAX_JOB_SHOTS:]
+        kept_fit = [s for s in old_fit if not is_job_shot(s)] + [s for s in old_fit if is_job_shot(s)][-MAX_JOB_SHOTS:]
         fit_shots, held = kept_fit + jf, old_held + jh
         if len(fit_shots) < 2 or not held:
             raise CalibrationError(f"too little data to refit ({len(fit_shots)} to fit, {len(held)} held out)")

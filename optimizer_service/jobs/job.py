@@ -28,6 +28,7 @@ from optimizer_service.jobs.report import job_result, progress_message, write_re
 from optimizer_service.jobs.runlog import JobSpec, RunFolder
 from optimizer_service.core.sampling import Sampler
 from optimizer_service.solvers.base import Record, Solver, SolverOptions, replay
+from optimizer_service.skinmodel.learned import model_report
 from optimizer_service.solvers.registry import setup_solver
 
 
@@ -201,7 +202,8 @@ class Job:
         self.ended_ns = now_ns()
         self.note(f"{state}: {reason}; rig {out.rest}")
         run_dir = str(self.run_folder.path)
-        extra = {"replayed_actuations": self.replayed, "target": self.spec.target_name, "rest": out.rest}
+        extra = {"replayed_actuations": self.replayed, "target": self.spec.target_name, "rest": out.rest,
+                 "model": model_report(self.rig)}  # the model's held-out errors and data, whichever solver ran
         best_mm = None
         if reach is not None:
             best_mm = float(reach.mean_err_mm)

@@ -9,8 +9,8 @@
       actuations.jsonl  one line per actuation, appended and flushed to disk before the next one
       result.json       the final result (absent while running or after a crash)
       events.log        human-readable notes (pauses, faults)
-      model/            the files the rig's skin model reads (core meshes), so that a solver that plans
-                        on the model replays from the folder alone
+      model/            the files the rig's skin model reads (core meshes, the learned correction), so
+                        that a solver that plans on the model replays from the folder alone
 
 A line is written only after its actuation's scan was evaluated, and is flushed and fsync'ed, so a
 ``kill -9`` loses at most the actuation in flight. A torn last line (a crash or a full disk mid-write)
@@ -49,6 +49,7 @@ REGISTRATION = "registration.json"  # how a target cut from a full-body scan was
 TAIL_CHUNK_BYTES = 1 << 16  # the log's tail is searched backwards for its last newline in chunks of this
 MODEL_DIR = "model/"
 MODEL_FILES = ("core_full_mesh", "core_roi_mesh")  # what simulation.world's skin model reads from disk
+CORRECTION_FILE = "correction.npz"  # model/ copy of the learned correction the job plans on (rig.correction_file)
 
 
 class RunFolderError(MannequinError):
@@ -158,18 +159,25 @@ class RunFolder:
         fsync_dir(path.parent)  # the folder itself
         return run
 
+    def _keep(self, src: Path, name: str) -> str:
+        (self.path / MODEL_DIR).mkdir(exist_ok=True)
+        with atomic_path(self.path / MODEL_DIR / name) as tmp:
+            shutil.copyfile(src, tmp)
+        return f"{MODEL_DIR}{name}"
+
     def _keep_model_files(self, rig: RigConfig) -> RigConfig:
-        """Copy the files the skin model reads into model/ and point the saved rig at them (relative)."""
+        """Copy the files the skin model reads (its meshes, the learned correction) into model/ and point the saved
+        rig at them (relative)."""
         changes = {}
         for field in MODEL_FILES:
             src = rig.resolve(getattr(rig.simulation, field))
             if src.is_file():
-                (self.path / "model").mkdir(exist_ok=True)
-                with atomic_path(self.path / "model" / f"{field}{src.suffix}") as tmp:
-                    shutil.copyfile(src, tmp)
-                changes[field] = f"{MODEL_DIR}{field}{src.suffix}"
-        return msgspec.structs.replace(rig, simulation=msgspec.structs.replace(rig.simulation, **changes)) \
-            if changes else rig
+                changes[field] = self._keep(src, f"{field}{src.suffix}")
+        if changes:
+            rig = msgspec.structs.replace(rig, simulation=msgspec.structs.replace(rig.simulation, **changes))
+        if rig.correction_file:  # read when the job plans on the model: the job plans on this copy
+            rig = msgspec.structs.replace(rig, correction_file=self._keep(Path(rig.correction_file), CORRECTION_FILE))
+        return rig
 
     def _write_json(self, name: str, obj) -> None:
         write_atomic(self.path / name, json.dumps(obj, indent=1))  # a reader never sees half a file
@@ -263,8 +271,14 @@ class RunFolder:
         for field, p in kept.items():
             if not Path(p).is_file():
                 raise RunFolderError(f"{p}: missing (the skin model's `simulation.{field}` of this run)")
-        return msgspec.structs.replace(rig, simulation=msgspec.structs.replace(rig.simulation, **kept)) \
-            if kept else rig
+        if kept:
+            rig = msgspec.structs.replace(rig, simulation=msgspec.structs.replace(rig.simulation, **kept))
+        if rig.correction_file:
+            corr = self.path.resolve() / rig.correction_file
+            if not corr.is_file():
+                raise RunFolderError(f"{corr}: missing (the learned correction this run planned on)")
+            rig = msgspec.structs.replace(rig, correction_file=str(corr))
+        return rig
 
     def target(self) -> Mesh:
         return load_mesh(self.path / "target.ply", units="m")

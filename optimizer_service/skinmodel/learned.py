@@ -493,6 +493,38 @@ def load_correction(rig) -> tuple[Correction | None, str]:
     return corr, ""
 
 
+def model_report(rig) -> dict:
+    """What the rig's model is and how well it predicts, for a job's report and ``mannequin status``: the
+    calibration's and the learned correction's held-out errors and how many actuations each has seen (None where
+    there is none; ``note`` says why a correction beside the rig file is not used)."""
+    cal = rig.calibration
+    out: dict = {"calibration": None if cal is None else {
+        "created": cal.created, "heldout_mm": cal.heldout_after_mm, "heldout_uncalibrated_mm": cal.heldout_before_mm,
+        "actuations_fit": cal.actuations_fit, "actuations_heldout": cal.actuations_heldout},
+        "correction": None, "note": ""}
+    try:
+        corr, out["note"] = load_correction(rig)
+    except CorrectionError as exc:
+        corr, out["note"] = None, str(exc)
+    if corr is not None:
+        m = corr.meta
+        out["correction"] = {"kind": corr.kind, "created": m.get("created", ""), "heldout_mm": m.get("heldout_mm"),
+                             "heldout_physics_mm": m.get("heldout_physics_mm"), "actuations_fit": corr.n_data,
+                             "actuations_heldout": m.get("actuations_heldout", 0), "from_jobs": m.get("from_jobs", 0)}
+    return out
+
+
+def correction_summary(rig) -> str:
+    """One line for ``mannequin status``: the learned correction's held-out error and data, or why there is none."""
+    c = model_report(rig)
+    if (corr := c["correction"]) is None:
+        return f"learned correction: {c['note'] or 'none (mannequin calibrate --correction)'}"
+    jobs = f", {corr['from_jobs']} of them from jobs" if corr["from_jobs"] else ""
+    return (f"learned correction: {corr['kind']} {corr['created']}, held-out error {corr['heldout_mm']:.2f} mm "
+            f"(physics alone {corr['heldout_physics_mm']:.2f} mm) over {corr['actuations_heldout']} actuations, "
+            f"learned from {corr['actuations_fit']}{jobs}")
+
+
 def predictor_for_rig(rig):
     """What plans on the rig's model: ``SkinPredictor.for_rig`` (calibrated when the rig has a calibration), with
     the learned correction beside the rig file when there is one that applies to it."""

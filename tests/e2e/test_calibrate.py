@@ -10,12 +10,14 @@ refitting after a job are what is tested here; the fit's accuracy is tests/optim
 from __future__ import annotations
 
 import json
+import re
 import signal
 from pathlib import Path
 
 import numpy as np
 import pytest
 
+from optimizer_service.calibration.learned import correction_shots_path
 from shared import messages as msg
 from shared.config import calibration_path, correction_path, load_rig
 from tests.e2e.stack import LocalStack, Progress, submit, write_test_rig
@@ -66,8 +68,9 @@ def model_rig(stack):
     return stack.rig_path
 
 
-def calibrate(stack, model_rig, name: str) -> Proc:
-    return Proc(mannequin("calibrate", "--rig", str(model_rig), "--connect", stack.endpoint, *ARGS), name, stack.log_dir)
+def calibrate(stack, model_rig, name: str, *extra: str) -> Proc:
+    return Proc(mannequin("calibrate", "--rig", str(model_rig), "--connect", stack.endpoint, *ARGS, *extra), name,
+                stack.log_dir)
 
 
 def bridge_measured_kpa(client, keys) -> np.ndarray:
@@ -80,12 +83,14 @@ def bridge_measured_kpa(client, keys) -> np.ndarray:
 
 
 def test_calibrate_over_zenoh_settles_scans_vents_and_keeps_the_calibration(stack, client, keys, model_rig):
-    p = calibrate(stack, model_rig, "calibrate-1")
+    p = calibrate(stack, model_rig, "calibrate-1", "--correction")
     code = p.popen.wait(600)
     out = p.output
     assert code == 0, out[-3000:]
     for line in ("fit 1/3: a = ", "fit 3/3", "held-out 1/1", "sequence done: rig vented"):
         assert line in out, out[-3000:]
+    # then the learned correction on the calibrated model, from the same actuations (adopted or not: it says which)
+    assert re.search(r"learned correction \(response, [23] actuations, .*held-out error [0-9.]+ mm physics alone", out), out[-3000:]
     cal = load_rig(model_rig, calibration=True).calibration
     # a scan of a skin that had not settled (the sim's equilibrium late under load) is left out, and says so
     left_out = out.count("mannequin calibrate: left out ")
@@ -99,6 +104,10 @@ def test_calibrate_over_zenoh_settles_scans_vents_and_keeps_the_calibration(stac
     status = Proc(mannequin("status", "--rig", str(model_rig), "--connect", stack.endpoint), "status", stack.log_dir)
     assert status.popen.wait(60) == 0, status.output
     assert f"held-out error {cal.heldout_after_mm:.2f} mm" in status.output and "h old" in status.output
+    assert "learned correction: " in status.output, status.output
+    # the jobs below test the parameter refit, which runs only while no learned correction is in use
+    correction_path(model_rig).unlink(missing_ok=True)
+    correction_shots_path(model_rig).unlink(missing_ok=True)
 
 
 def test_ctrl_c_vents_the_rig_leaves_the_calibration_and_exits_130(stack, client, keys, model_rig):
@@ -165,8 +174,8 @@ def _scanner_status(client, keys) -> dict:
 
 def test_an_open_loop_job_actuates_once_scans_only_to_verify_and_vents(stack, client, keys, model_rig):
     """Refused without a learned correction; with one (written here for the model as it is now), one accepted
-    setpoint, then the vent; no capture unless --verify asks for one settled scan. Unverified first: the
-    verified job's scan is data, and the refit after it changes the model the correction was learned on."""
+    setpoint, then the vent; no capture unless --verify asks for one settled scan, and only that scan is data for
+    the refit after the job (this correction keeps no data: the refit says so and leaves it)."""
     correction_path(model_rig).unlink(missing_ok=True)
     reply = submit(client, keys, solver=None, open_loop=True, pose_mode="fixed")
     assert not reply.ok and "mannequin calibrate --correction" in reply.reason, reply.reason
@@ -190,6 +199,9 @@ def test_an_open_loop_job_actuates_once_scans_only_to_verify_and_vents(stack, cl
         captures = after_scanner["captures_ok"] - scanner["captures_ok"]
         assert captures >= 2 if verify else captures == 0  # a settled scan: captures until two agree
         assert np.max(np.abs(bridge_measured_kpa(client, keys))) <= tol
+        report = json.loads((Path(res.run_dir) / "result.json").read_text())["model"]
+        assert report["correction"]["kind"] == "response" and report["correction"]["actuations_fit"] == 4, report
+    stack.procs["optimizer"].wait_for(r"correction refit: not refitted: .*correction\.shots\.npz: missing", 60)
 
 
 def test_kill_9_of_calibrate_vents_the_rig_and_an_optimizer_restart_during_it_does_not(stack, client, keys, model_rig):

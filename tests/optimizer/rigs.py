@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import msgspec
 import numpy as np
 
@@ -32,3 +34,17 @@ def write_correction(rig_path, n: int = 4, seed: int = 0):
     p = np.array([physics.predict(x).points_m for x in a])
     corr = learn(a, rng.normal(0.0, CORRECTION_NOISE_MM, p.shape), lo, hi, physics_m=p, meta={"model": model_key(rig)})
     return save_correction(rig_path, corr)
+
+
+def job_run_folder(path, rig, pressure_kpa, points_m, more=()):
+    """A run folder as a job leaves it: rig.json and one log line per (pressures, samples)."""
+    path.mkdir()
+    (path / "rig.json").write_text(json.dumps(msgspec.to_builtins(rig)))
+    lines = []
+    for i, (p, pts) in enumerate([(pressure_kpa, points_m), *more]):
+        lines.append(msgspec.json.encode({"actuation": i + 1, "step": 0, "kind": "plan", "a_kpa": [1.0] * rig.k,
+                                 "pressure_kpa": np.asarray(p, np.float64).tolist(), "points_m": np.asarray(pts).tolist(),
+                                 "normals": np.zeros_like(pts).tolist(), "noise_mm": None, "D": 1.0,
+                                 "mean_err_mm": 1.0, "max_err_mm": 1.0, "pose": np.eye(4).tolist()}).decode())
+    (path / "actuations.jsonl").write_text("\n".join(lines) + "\n")  # NaN written as null, as msgspec writes it
+    return path

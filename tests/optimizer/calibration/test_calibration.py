@@ -19,6 +19,7 @@ from optimizer_service.plants.base import Measurement
 from optimizer_service.core.sampling import Sampler
 from optimizer_service.plants.sim import SimPlant
 from shared.config import DEFAULT_RIG, calibration_path, load_rig
+from tests.optimizer.rigs import job_run_folder
 
 GAIN = np.array([1.04, 0.96, 1.0, 1.03])
 OFFSET_KPA = np.array([0.3, -0.2, 0.0, 0.25])
@@ -102,20 +103,6 @@ def test_bad_data_is_refused_with_a_reason(setup, tmp_path):
                                   "scan 1")
 
 
-def _run_folder(path, rig, pressure_kpa, points_m, more=()):
-    """A run folder as a job leaves it: rig.json and one log line per (pressures, samples)."""
-    path.mkdir()
-    (path / "rig.json").write_text(json.dumps(msgspec.to_builtins(rig)))
-    lines = []
-    for i, (p, pts) in enumerate([(pressure_kpa, points_m), *more]):
-        lines.append(msgspec.json.encode({"actuation": i + 1, "step": 0, "kind": "plan", "a_kpa": [1.0] * rig.k,
-                                 "pressure_kpa": np.asarray(p, np.float64).tolist(), "points_m": np.asarray(pts).tolist(),
-                                 "normals": np.zeros_like(pts).tolist(), "noise_mm": None, "D": 1.0,
-                                 "mean_err_mm": 1.0, "max_err_mm": 1.0, "pose": np.eye(4).tolist()}).decode())
-    (path / "actuations.jsonl").write_text("\n".join(lines) + "\n")  # NaN written as null, as msgspec writes it
-    return path
-
-
 def test_refused_logs_leave_an_existing_calibration_untouched(setup, tmp_path, capsys):
     rig, fit_shots, _, res = setup
     rig_file = tmp_path / "lab.toml"
@@ -124,9 +111,9 @@ def test_refused_logs_leave_an_existing_calibration_untouched(setup, tmp_path, c
     assert written == tmp_path / "lab.calibration.toml"
     before = written.read_bytes()
     pts = fit_shots[0].points_m
-    other = _run_folder(tmp_path / "other", msgspec.structs.replace(rig, rig=msgspec.structs.replace(rig.rig, name="lab2")),
+    other = job_run_folder(tmp_path / "other", msgspec.structs.replace(rig, rig=msgspec.structs.replace(rig.rig, name="lab2")),
                         [1.0] * 4, pts)
-    nan = _run_folder(tmp_path / "nan", rig, [1.0, float("nan"), 1.0, 1.0], pts)
+    nan = job_run_folder(tmp_path / "nan", rig, [1.0, float("nan"), 1.0, 1.0], pts)
     for folder, why in ((other, "log from another rig"), (nan, "line 1 is damaged: Expected `float`, got `null` - at `$.pressure_kpa[1]`")):
         assert main(["--rig", str(rig_file), "--from-runs", str(folder)]) == 2
         err = capsys.readouterr().err.strip()
@@ -183,7 +170,7 @@ def test_refit_after_a_job_replaces_a_poor_calibration_and_reports_the_first_act
                                    camera_translation_mm=[0.0, 0.0, 0.0], heldout_after_mm=99.0)
     write_calibration(rig_file, poor)
     save_shots(rig_file, fit_shots[:3], held[:1])
-    run = _run_folder(tmp_path / "job-1", rig, held[1].pressure_kpa, held[1].points_m,
+    run = job_run_folder(tmp_path / "job-1", rig, held[1].pressure_kpa, held[1].points_m,
                       more=[(s.pressure_kpa, s.points_m) for s in fit_shots[3:]] + [(held[0].pressure_kpa, held[0].points_m)])
     (run / "result.json").write_text(json.dumps({"state": "done"}))
     entry = refit_after_job(msgspec.structs.replace(rig, calibration=poor), rig_file, run,
@@ -209,7 +196,7 @@ def test_refit_refuses_another_rigs_log_and_leaves_the_calibration(setup, tmp_pa
     rig_file.write_bytes(DEFAULT_RIG.read_bytes())
     written = write_calibration(rig_file, res.calibration)
     before = written.read_bytes()
-    other = _run_folder(tmp_path / "other", msgspec.structs.replace(rig, rig=msgspec.structs.replace(rig.rig, name="lab2")),
+    other = job_run_folder(tmp_path / "other", msgspec.structs.replace(rig, rig=msgspec.structs.replace(rig.rig, name="lab2")),
                         [1.0] * 4, fit_shots[0].points_m)
     entry = refit_after_job(msgspec.structs.replace(rig, calibration=res.calibration), rig_file, other)
     assert not entry["adopted"] and "log from another rig" in entry["why"]

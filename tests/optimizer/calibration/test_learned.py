@@ -1,22 +1,31 @@
 """The learned correction fitted from a plant's shots (optimizer_service/calibration/learned.py) on a coarse
 cable-net variant: the held-out error falls with the data, a refit that predicts worse keeps the model in use,
-and the correction kept beside the rig file is what the model plans on (only while it applies to that model)."""
+the correction kept beside the rig file is what the model plans on (only while it applies to that model), a
+job's scans relearn it, and a job's run folder keeps the copy it planned on."""
 
 from __future__ import annotations
 
+import json
 import shutil
 
 import msgspec
 import numpy as np
 import pytest
 
-from optimizer_service.calibration.fit import design, facing_samples, mean_error_mm
-from optimizer_service.calibration.learned import fit_correction, learn_beside, physics_points
+from optimizer_service.calibration.fit import design, facing_samples, mean_error_mm, split_runs
+from optimizer_service.calibration.learned import (correction_shots_path, fit_correction, learn_beside,
+                                                   load_correction_shots, physics_points, refit_correction_after_job)
+from optimizer_service.calibration.store import file_summary
+from optimizer_service.jobs.runlog import JobSpec, RunFolder
 from optimizer_service.calibration.sequence import acquire
 from optimizer_service.plants.sim import SimPlant
-from optimizer_service.skinmodel.learned import CorrectedPredictor, CorrectionError, load_correction, predictor_for_rig
+from optimizer_service.skinmodel.learned import (CorrectedPredictor, CorrectionError, load_correction, model_report,
+                                                 predictor_for_rig, save_correction)
 from optimizer_service.skinmodel.predictor import SkinPredictor
 from shared.config import DEFAULT_RIG, Calibration, correction_path, load_rig
+from shared.errors import MannequinError
+from shared.geometry import Mesh
+from tests.optimizer.rigs import job_run_folder
 from simulation.cablenet.rigs import variant_rig
 from simulation.world import mannequin_for
 
@@ -102,3 +111,81 @@ def test_the_correction_beside_the_rig_file_is_what_the_model_plans_on(family, t
     path.write_bytes(b"garbage")
     with pytest.raises(CorrectionError, match="unreadable"):
         predictor_for_rig(loaded())
+
+
+def test_a_job_relearns_the_correction_from_its_scans_and_a_worse_one_is_not_adopted(family, tmp_path):
+    """[jobs] refit_correction: the job's settled scans join the data kept beside the correction (every third
+    held out); the physics is solved only at the job's actuations; adopted only when it predicts better."""
+    rig, fit_shots, held, pf, ph, mask = family
+    rig_file = tmp_path / "lab.toml"
+    shutil.copyfile(DEFAULT_RIG, rig_file)
+    loaded = lambda: coarse(load_rig(rig_file, calibration=True))  # noqa: E731
+    first = learn_beside(loaded(), rig_file, fit_shots[:FEW], held)  # from few actuations: room to improve
+    assert first.adopt
+    kept = load_correction_shots(loaded(), rig_file)
+    assert [s.source for s in kept.fit] == [s.source for s in fit_shots[:FEW]] and len(kept.heldout) == len(held)
+    np.testing.assert_allclose(kept.fit_physics_m, pf[:FEW])
+    np.testing.assert_allclose(kept.held_physics_m, ph)
+    job = fit_shots[FEW:]  # a job's settled scans on the same plant
+    run = job_run_folder(tmp_path / "job-1", rig, job[0].pressure_kpa, job[0].points_m,
+                         more=[(s.pressure_kpa, s.points_m) for s in job[1:]])
+    (run / "result.json").write_text(json.dumps({"state": "done"}))
+    entry = refit_correction_after_job(loaded(), rig_file, run)
+    job_fit, job_held = split_runs(job)
+    assert entry["adopted"], entry
+    assert entry["heldout_refit_mm"] < entry["heldout_in_use_mm"] < entry["heldout_physics_mm"], entry
+    assert (entry["actuations_fit"], entry["actuations_heldout"]) == (FEW + len(job_fit), len(held) + len(job_held))
+    assert json.loads((run / "result.json").read_text())["refit_correction"]["adopted"] is True
+    report = model_report(loaded())["correction"]
+    assert report["actuations_fit"] == FEW + len(job_fit) and report["from_jobs"] == len(job_fit), report
+    assert report["heldout_mm"] == pytest.approx(entry["heldout_refit_mm"])
+    line = file_summary(loaded(), rig_file).splitlines()[1]  # mannequin status's line
+    assert line.startswith("learned correction: response") and f"{entry['heldout_refit_mm']:.2f} mm" in line, line
+    assert f"{len(job_fit)} of them from jobs" in line, line
+    # a job whose scans are off (a bumped scanner: every sample 20 mm away) would teach it wrong: kept as it was
+    before = correction_path(rig_file).read_bytes(), correction_shots_path(rig_file).read_bytes()
+    bumped = job_run_folder(tmp_path / "job-2", rig, held[0].pressure_kpa, held[0].points_m + [0.0, 0.0, 0.02],
+                            more=[(held[1].pressure_kpa, held[1].points_m + [0.0, 0.0, 0.02])])
+    worse = refit_correction_after_job(loaded(), rig_file, bumped)
+    assert not worse["adopted"] and worse["why"].startswith("not adopted"), worse
+    assert worse["heldout_refit_mm"] > worse["heldout_in_use_mm"], worse
+    assert (correction_path(rig_file).read_bytes(), correction_shots_path(rig_file).read_bytes()) == before
+
+
+def test_without_kept_data_or_a_correction_the_refit_says_why_and_writes_nothing(family, tmp_path):
+    rig, fit_shots, held, *_ = family
+    rig_file = tmp_path / "lab.toml"
+    shutil.copyfile(DEFAULT_RIG, rig_file)
+    loaded = lambda: coarse(load_rig(rig_file, calibration=True))  # noqa: E731
+    run = job_run_folder(tmp_path / "job", rig, fit_shots[0].pressure_kpa, fit_shots[0].points_m)
+    none = refit_correction_after_job(loaded(), rig_file, run)
+    assert not none["adopted"] and "no learned correction" in none["why"], none
+    learn_beside(loaded(), rig_file, fit_shots, held)
+    correction_shots_path(rig_file).unlink()
+    before = correction_path(rig_file).read_bytes()
+    missing = refit_correction_after_job(loaded(), rig_file, run)
+    assert not missing["adopted"] and "correction.shots.npz: missing" in missing["why"], missing
+    assert correction_path(rig_file).read_bytes() == before and not correction_shots_path(rig_file).exists()
+
+
+def test_a_run_folder_keeps_the_correction_its_job_plans_on(family, tmp_path):
+    """A resumed job replays on the correction it started with, not one learned since."""
+    rig, fit_shots, held, *_ = family
+    rig_file = tmp_path / "lab.toml"
+    shutil.copyfile(DEFAULT_RIG, rig_file)
+    learn_beside(coarse(load_rig(rig_file, calibration=True)), rig_file, fit_shots, held)
+    started = coarse(load_rig(rig_file, calibration=True))
+    planned_on = correction_path(rig_file).read_bytes()
+    spec = JobSpec(job_id="j", target_name="t")
+    target = Mesh(np.zeros((3, 3)), np.array([[0, 1, 2]], np.int32), "t")
+    run = RunFolder.create(tmp_path / "runs", spec, started, target)
+    assert json.loads((run.path / "rig.json").read_text())["correction_file"] == "model/correction.npz"
+    since = learn_beside(coarse(load_rig(rig_file, calibration=True)), rig_file, fit_shots[:FEW], held[:1])
+    save_correction(rig_file, since.correction)  # another correction beside the rig file since the job started
+    assert correction_path(rig_file).read_bytes() != planned_on
+    again = RunFolder(run.path).rig()
+    assert again.correction_file == str((run.path / "model" / "correction.npz").resolve())
+    assert open(again.correction_file, "rb").read() == planned_on
+    (run.path / "model" / "correction.npz").unlink()
+    with pytest.raises(MannequinError, match="missing .the learned correction this run planned on"):
+        RunFolder(run.path).rig()
