@@ -97,11 +97,16 @@ def calibrate_parser():
                    help="fit the thickness and the opening pressure even when the conditioning check would leave them "
                         "at the model's value (their weak prior still bounds them)")
     p.add_argument("--seed", type=int_at_least(0), default=0, help="seed of the design and of the plant's noise")
-    p.add_argument("--correction", action="store_true",
-                   help="also learn what the (calibrated) model still gets wrong from the same actuations "
-                        "(optimizer_service/skinmodel/learned.py) and keep it beside the rig file as "
-                        "<rig stem>.correction.npz when it predicts the held-out ones better; exit 0 when either "
-                        "the parameters or the correction were adopted")
+    learned = p.add_mutually_exclusive_group()
+    learned.add_argument("--correction", action="store_true",
+                         help="also learn what the (calibrated) model still gets wrong from the same actuations "
+                              "(optimizer_service/skinmodel/learned.py) and keep it beside the rig file as "
+                              "<rig stem>.correction.npz when it predicts the held-out ones better; exit 0 when "
+                              "either the parameters or the correction were adopted")
+    learned.add_argument("--correction-only", action="store_true",
+                         help="learn only the correction, on the model as it is (its calibration, if any): no "
+                              "parameter fit. On a rig built differently from its model the correction alone "
+                              "predicts as well as both for a twentieth of the CPU (docs/BENCHMARKS.md)")
     add_zenoh_arguments(p)
     return p
 
@@ -125,6 +130,9 @@ def main(argv: list[str] | None = None) -> int:
         spec = args.plant or ("sim" if args.plant_rig else None)
         if args.plant_rig and spec != "sim":
             parser.error("--plant-rig is for the sim plant (an outside plant or the Zenoh rig brings its own physics)")
+        if args.correction_only and (args.nodes is not None or args.no_footprints or args.no_drop):
+            parser.error("--nodes, --no-footprints and --no-drop are for the parameter fit, which --correction-only "
+                         "leaves out")
         use_plant = spec is not None or not args.from_runs
         n_fit = args.actuations if args.actuations is not None else (2 * rig.k + 1 if use_plant else 0)
         if n_fit and not use_plant:
@@ -178,10 +186,29 @@ def main(argv: list[str] | None = None) -> int:
         if stop.requested:
             raise KeyboardInterrupt
         stop.interrupt = True
-        groups = tuple(g for g in GROUPS if not (g == "footprints" and args.no_footprints))
-        result = fit(rig, fit_shots, held, nodes=args.nodes, groups=groups, max_nfev=args.max_evals,
-                     plant=plant_name, runs=args.from_runs, progress=say,
-                     vif_limit=math.inf if args.no_drop else VIF_LIMIT)
+        result = None
+        if not args.correction_only:
+            groups = tuple(g for g in GROUPS if not (g == "footprints" and args.no_footprints))
+            result = fit(rig, fit_shots, held, nodes=args.nodes, groups=groups, max_nfev=args.max_evals,
+                         plant=plant_name, runs=args.from_runs, progress=say,
+                         vif_limit=math.inf if args.no_drop else VIF_LIMIT)
+        adopted = result is not None and result.adopt
+        if result is not None:
+            report_fit(result, rig, args.rig, fit_shots, held, say)
+            if adopted:  # what a stop from here on says
+                untouched = f"the new calibration {calibration_path(args.rig)} stays"
+        if args.correction or args.correction_only:
+            import msgspec
+
+            from optimizer_service.calibration.learned import learn_beside
+
+            # the model it then plans on: the calibration just adopted, else the one it had
+            model_rig = msgspec.structs.replace(rig, calibration=result.calibration) if adopted else rig
+            try:
+                adopted = learn_beside(model_rig, args.rig, fit_shots, held, plant=plant_name, progress=say).adopt \
+                    or adopted
+            except (MannequinError, OSError) as exc:  # too little data, a file that cannot be written: the
+                say(f"learned correction not learned: {exc}")  # parameters' outcome stands
     except (Cancelled, KeyboardInterrupt) as exc:
         rest = getattr(exc, "rest", "")
         print(f"mannequin calibrate: cancelled{': rig ' + rest if rest else ''}; {untouched}", file=sys.stderr)
@@ -196,32 +223,25 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     finally:
         stop.uninstall()
+    return 0 if adopted else 1
+
+
+def report_fit(result, rig: RigConfig, rig_path: str, fit_shots, held, say: Callable[[str], None]) -> None:
+    """Print the fitted parameters, draw the error picture, and keep the calibration (and its shots) beside the
+    rig file when it predicts the held-out actuations better than the model in use."""
     cal = result.calibration
     for name, x, s in zip(result.names, result.x, result.sigma):
         say(f"  {name:24s} {x:9.4f} ± {s:.4f}")
     if cal.dropped:
         say(f"left at the model's value (not identifiable from scans): {', '.join(cal.dropped)}")
-    png = calibration_path(args.rig).with_suffix(".png")
+    png = calibration_path(rig_path).with_suffix(".png")
     error_figure(result, rig, png)
     if result.adopt:
-        path = write_calibration(args.rig, cal)
-        save_shots(args.rig, fit_shots, held)  # a refit after a job starts from these
+        path = write_calibration(rig_path, cal)
+        save_shots(rig_path, fit_shots, held)  # a refit after a job starts from these
         say(f"held-out error {result.heldout_before_mm:.3f} → {result.heldout_after_mm:.3f} mm "
             f"({result.heldout_before_mm / max(result.heldout_after_mm, 1e-9):.1f}× lower); wrote {path} and {png} "
             f"({result.solves} model solves, {result.wall_s:.0f} s)")
     else:
         say(f"not adopted: held-out error {result.heldout_after_mm:.3f} mm is not below {result.heldout_current_mm:.3f} "
-            f"mm of the model in use; {calibration_path(args.rig)} left as it was (picture: {png})")
-    if not args.correction:
-        return 0 if result.adopt else 1
-    import msgspec
-
-    from optimizer_service.calibration.learned import learn_beside
-
-    model_rig = msgspec.structs.replace(rig, calibration=cal) if result.adopt else rig  # what the model plans on now
-    try:
-        learned = learn_beside(model_rig, args.rig, fit_shots, held, plant=plant_name, progress=say)
-    except (MannequinError, OSError) as exc:
-        say(f"learned correction not learned: {exc}")
-        return 0 if result.adopt else 1
-    return 0 if result.adopt or learned.adopt else 1
+            f"mm of the model in use; {calibration_path(rig_path)} left as it was (picture: {png})")

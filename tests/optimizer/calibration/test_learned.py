@@ -22,7 +22,7 @@ from optimizer_service.plants.sim import SimPlant
 from optimizer_service.skinmodel.learned import (CorrectedPredictor, CorrectionError, load_correction, model_report,
                                                  predictor_for_rig, save_correction)
 from optimizer_service.skinmodel.predictor import SkinPredictor
-from shared.config import DEFAULT_RIG, Calibration, correction_path, load_rig
+from shared.config import DEFAULT_RIG, Calibration, calibration_path, correction_path, load_rig
 from shared.errors import MannequinError
 from shared.geometry import Mesh
 from tests.optimizer.rigs import job_run_folder
@@ -189,3 +189,28 @@ def test_a_run_folder_keeps_the_correction_its_job_plans_on(family, tmp_path):
     (run.path / "model" / "correction.npz").unlink()
     with pytest.raises(MannequinError, match="missing .the learned correction this run planned on"):
         RunFolder(run.path).rig()
+
+
+def test_calibrate_correction_only_learns_it_without_a_parameter_fit(tmp_path, capsys):
+    """`mannequin calibrate --correction-only` in-process against a cable-net plant: the designed sequence, then
+    the correction on the model as it is (no Jacobian, no calibration file), kept with its data."""
+    from optimizer_service.app.calibrate import main
+    from simulation.cablenet.rigs import variant_rig_text
+
+    rig_file = tmp_path / "coarse.toml"
+    rig_file.write_text(DEFAULT_RIG.read_text().replace("[simulation]\n", "[simulation]\nnodes = 300\n")
+                        + "\n[scanner.virtual]\nwidth_px = 160\nheight_px = 200\n")
+    plant_file = tmp_path / "plant.toml"
+    plant_file.write_text(variant_rig_text(VARIANT, rig_file))
+    args = ["--rig", str(rig_file), "--plant-rig", str(plant_file), "--actuations", "5", "--holdout", "2"]
+    with pytest.raises(SystemExit) as bad:
+        main([*args, "--correction-only", "--nodes", "600"])
+    assert bad.value.code == 2 and "--correction-only leaves out" in capsys.readouterr().err
+    assert main([*args, "--correction-only"]) == 0
+    out = capsys.readouterr().out
+    assert "designed sequence: 5 actuations to fit, 2 held out" in out and "Jacobian" not in out, out
+    assert not calibration_path(rig_file).exists()
+    report = model_report(load_rig(rig_file, calibration=True))["correction"]
+    assert report["actuations_fit"] == 5 and report["actuations_heldout"] == 2, report
+    assert report["heldout_mm"] < 0.5 * report["heldout_physics_mm"], report
+    assert len(load_correction_shots(load_rig(rig_file, calibration=True), rig_file).fit) == 5
