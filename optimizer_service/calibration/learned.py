@@ -18,11 +18,10 @@ from typing import Callable
 import numpy as np
 
 from shared.config import correction_path
-from shared.errors import MannequinError
 from shared.files import write_atomic
 from shared.units import MM_PER_M
 from optimizer_service.calibration.fit import CalibrationError, Shot, check_shot, mean_error_mm, shots_from_run, split_runs
-from optimizer_service.calibration.store import MAX_JOB_SHOTS, is_job_shot
+from optimizer_service.calibration.store import MAX_JOB_SHOTS, adoption, is_job_shot, record_refit
 from optimizer_service.skinmodel.learned import DEFAULT_KIND, Correction, CorrectionError, learn, load_correction, model_key, save_correction
 
 
@@ -215,14 +214,11 @@ def refit_correction_after_job(rig, rig_path: str | Path, run_dir: str | Path, *
     report's ``refit_correction`` entry, also written into the job's result.json; never raises for refused
     data or a failed fit: the entry says why and the correction in use is untouched.
     """
-    from optimizer_service.jobs.runlog import RunFolder
     from optimizer_service.skinmodel.predictor import SkinPredictor
 
     say = progress or (lambda s: None)
-    t0, c0 = time.perf_counter(), time.thread_time()
-    run = RunFolder(run_dir)
-    entry: dict = {"adopted": False, "correction": str(correction_path(rig_path))}
-    try:
+
+    def attempt(entry: dict) -> None:
         try:
             current, note = load_correction(rig)
         except CorrectionError as exc:
@@ -235,16 +231,13 @@ def refit_correction_after_job(rig, rig_path: str | Path, run_dir: str | Path, *
                                    + ("missing" if kept is None else "kept for another model of the rig")
                                    + " (mannequin calibrate --correction keeps the data a refit starts from)")
         job = shots_from_run(rig, run_dir, int(np.prod(rig.roi.sample_grid)))
-        if not job:
-            raise CalibrationError(f"{run.path.name} holds no scanned actuation")
         job_m = physics_points(SkinPredictor.for_rig(rig), job)
-        order = list(range(len(job)))
-        jf, jh = split_runs(order)
+        jf, jh = split_runs(list(range(len(job))))
         fit_shots, fit_m = _recent(kept.fit + [job[i] for i in jf],
                                    np.concatenate([kept.fit_physics_m, job_m[jf]]), MAX_JOB_SHOTS)
         held, held_m = _recent(kept.heldout + [job[i] for i in jh],
                                np.concatenate([kept.held_physics_m, job_m[jh]]), MAX_JOB_SHOTS)
-        say(f"correction refit: {len(fit_shots)} actuations to learn from ({len(jf)} from {run.path.name}), "
+        say(f"correction refit: {len(fit_shots)} actuations to learn from ({len(jf)} from {Path(run_dir).name}), "
             f"{len(held)} held out")
         meta = dict(current.meta, created=_now(), runs=[*current.meta.get("runs", []), str(run_dir)][-MAX_JOB_SHOTS:],
                     from_jobs=sum(is_job_shot(s) for s in fit_shots))
@@ -256,20 +249,10 @@ def refit_correction_after_job(rig, rig_path: str | Path, run_dir: str | Path, *
         if res.adopt:
             save_correction_shots(rig_path, fit_shots, held, fit_m, held_m, kept.model)
             save_correction(rig_path, res.correction)
-            entry["why"] = (f"held-out error {res.heldout_current_mm:.3f} → {res.heldout_after_mm:.3f} mm: "
-                            "the next job plans on the relearned correction")
-        else:
-            entry["why"] = (f"not adopted: held-out error {res.heldout_after_mm:.3f} mm is not below "
-                            f"{res.heldout_current_mm:.3f} mm of the correction in use")
-    except MannequinError as exc:  # CalibrationError, a run folder that does not read, a model that fails
-        entry["why"] = f"not refitted: {exc}"
-    except Exception as exc:  # a bug must not take the job service's thread down: the entry says what happened
-        entry["why"] = f"not refitted: internal error: {type(exc).__name__}: {exc}"
-    entry["wall_s"], entry["cpu_s"] = time.perf_counter() - t0, time.thread_time() - c0
-    try:
-        result = run.result() or {}
-        run.write_result(result | {"refit_correction": entry})
-    except (MannequinError, OSError) as exc:
-        entry["why"] += f" (result.json not updated: {exc})"
+        entry["why"] = adoption(res.adopt, res.heldout_current_mm, res.heldout_after_mm, "relearned correction",
+                                "correction in use")
+
+    entry = record_refit(run_dir, "refit_correction", {"adopted": False, "correction": str(correction_path(rig_path))},
+                         attempt)
     say(f"correction refit: {entry['why']} ({entry['wall_s']:.1f} s)")
     return entry

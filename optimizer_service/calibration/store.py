@@ -180,6 +180,36 @@ def fitted_groups(cal: Calibration | None) -> tuple[str, ...]:
     return tuple(g for g in GROUPS if marks[g] in cal.uncertainty) or GROUPS
 
 
+def record_refit(run_dir: str | Path, key: str, entry: dict, attempt: Callable[[dict], None]) -> dict:
+    """Run one refit after a job: ``attempt(entry)`` fills ``entry`` (its ``why`` included); refused data, a model
+    that fails or a bug become ``why`` ("not refitted: …") instead of an exception, so the job service's thread
+    carries on and the model in use is untouched. ``entry`` (with wall and CPU seconds) is written into the job's
+    result.json under ``key`` and returned."""
+    from optimizer_service.jobs.runlog import RunFolder
+
+    t0, c0 = time.perf_counter(), time.thread_time()
+    try:
+        attempt(entry)
+    except MannequinError as exc:  # CalibrationError, a run folder that does not read, a model that fails
+        entry["why"] = f"not refitted: {exc}"
+    except Exception as exc:  # a bug must not take the job service's thread down: the entry says what happened
+        entry["why"] = f"not refitted: internal error: {type(exc).__name__}: {exc}"
+    entry["wall_s"], entry["cpu_s"] = time.perf_counter() - t0, time.thread_time() - c0
+    run = RunFolder(run_dir)
+    try:
+        run.write_result((run.result() or {}) | {key: entry})
+    except (MannequinError, OSError) as exc:
+        entry["why"] += f" (result.json not updated: {exc})"
+    return entry
+
+
+def adoption(adopt: bool, in_use_mm: float, refit_mm: float, refit: str, in_use: str) -> str:
+    """The ``why`` of a refit that ran: what the next job plans on, and the held-out errors that decided it."""
+    if adopt:
+        return f"held-out error {in_use_mm:.3f} → {refit_mm:.3f} mm: the next job plans on the {refit}"
+    return f"not adopted: held-out error {refit_mm:.3f} mm is not below {in_use_mm:.3f} mm of the {in_use}"
+
+
 def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *, groups=None,
                     max_nfev: int = 8, progress: Callable[[str], None] | None = None) -> dict:
     """Refit the calibration with a finished job's log added to the data it was fitted on; adopt it only when it
@@ -188,19 +218,16 @@ def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *
     ``rig`` is the rig the job ran with (its calibration, if any, is the one in use). Returns the report's
     ``refit`` entry, also written into the job's result.json: the model's prediction error for the job's first
     planned actuation before and after, the held-out errors, adopted or not and why. Never raises for refused
-    data or a failed fit: the entry says why and the calibration in use is untouched.
+    data or a failed fit (``record_refit``): the entry says why and the calibration in use is untouched.
     """
-    from optimizer_service.jobs.runlog import RunFolder
     from simulation.world import mannequin_for
 
     from optimizer_service.skinmodel.predictor import calibrated_rig
 
     say = progress or (lambda s: None)
-    t0 = time.perf_counter()
-    run = RunFolder(run_dir)
     cal = rig.calibration
-    entry: dict = {"adopted": False, "calibration": str(calibration_path(rig_path))}
-    try:
+
+    def attempt(entry: dict) -> None:
         n = int(np.prod(rig.roi.sample_grid))
         job = shots_from_run(rig, run_dir, n)
         old_fit, old_held = load_shots(rig, rig_path)
@@ -212,7 +239,7 @@ def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *
             raise CalibrationError(f"too little data to refit ({len(fit_shots)} to fit, {len(held)} held out)")
         nodes = cal.nodes if cal is not None else None
         check = tuple(c for c in CANDIDATES if cal is None or c not in cal.dropped)
-        say(f"refit: {len(fit_shots)} actuations to fit ({len(jf)} from {run.path.name}), {len(held)} held out")
+        say(f"refit: {len(fit_shots)} actuations to fit ({len(jf)} from {Path(run_dir).name}), {len(held)} held out")
         res = fit(rig, fit_shots, held, nodes=nodes, groups=groups or fitted_groups(cal), check=check, max_nfev=max_nfev,
                   plant=cal.plant if cal is not None else "", runs=[*(cal.runs if cal is not None else []), str(run_dir)],
                   progress=say)
@@ -228,21 +255,9 @@ def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *
         if res.adopt:
             write_calibration(rig_path, res.calibration)
             save_shots(rig_path, fit_shots, held)
-            entry["why"] = (f"held-out error {res.heldout_current_mm:.3f} → {res.heldout_after_mm:.3f} mm: "
-                            "the next job plans on the refitted model")
-        else:
-            entry["why"] = (f"not adopted: held-out error {res.heldout_after_mm:.3f} mm is not below "
-                            f"{res.heldout_current_mm:.3f} mm of the model in use")
-    except MannequinError as exc:  # CalibrationError, a run folder that does not read, a model that fails
-        entry["why"] = f"not refitted: {exc}"
-    except Exception as exc:  # a bug must not take the job service's thread down: the entry says what happened
-        entry["why"] = f"not refitted: internal error: {type(exc).__name__}: {exc}"
-    entry["wall_s"] = time.perf_counter() - t0
-    try:
-        result = run.result() or {}
-        run.write_result(result | {"refit": entry})
-    except (MannequinError, OSError) as exc:
-        entry["why"] += f" (result.json not updated: {exc})"
+        entry["why"] = adoption(res.adopt, res.heldout_current_mm, res.heldout_after_mm, "refitted model", "model in use")
+
+    entry = record_refit(run_dir, "refit", {"adopted": False, "calibration": str(calibration_path(rig_path))}, attempt)
     first = "" if "first_actuation_before_mm" not in entry else (
         f"; prediction error at the job's first actuation {entry['first_actuation_before_mm']:.3f} mm before, "
         f"{entry['first_actuation_after_mm']:.3f} mm after the refit")
