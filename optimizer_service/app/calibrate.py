@@ -107,6 +107,9 @@ def calibrate_parser():
                          help="learn only the correction, on the model as it is (its calibration, if any): no "
                               "parameter fit. On a rig built differently from its model the correction alone "
                               "predicts as well as both for a twentieth of the CPU (docs/BENCHMARKS.md)")
+    p.add_argument("--forget", action="store_true",
+                   help="with --correction(-only): learn it from this sequence (and --from-runs) alone, not with the "
+                        "actuations kept beside the correction from earlier calibrations and jobs (the rig was rebuilt)")
     add_zenoh_arguments(p)
     return p
 
@@ -130,6 +133,8 @@ def main(argv: list[str] | None = None) -> int:
         spec = args.plant or ("sim" if args.plant_rig else None)
         if args.plant_rig and spec != "sim":
             parser.error("--plant-rig is for the sim plant (an outside plant or the Zenoh rig brings its own physics)")
+        if args.forget and not (args.correction or args.correction_only):
+            parser.error("--forget is for the learned correction (--correction or --correction-only)")
         if args.correction_only and (args.nodes is not None or args.no_footprints or args.no_drop):
             parser.error("--nodes, --no-footprints and --no-drop are for the parameter fit, which --correction-only "
                          "leaves out")
@@ -205,8 +210,8 @@ def main(argv: list[str] | None = None) -> int:
             # the model it then plans on: the calibration just adopted, else the one it had
             model_rig = msgspec.structs.replace(rig, calibration=result.calibration) if adopted else rig
             try:
-                adopted = learn_beside(model_rig, args.rig, fit_shots, held, plant=plant_name, progress=say).adopt \
-                    or adopted
+                adopted = learn_beside(model_rig, args.rig, fit_shots, held, plant=plant_name, progress=say,
+                                       previous=not args.forget).adopt or adopted
             except (MannequinError, OSError) as exc:  # too little data, a file that cannot be written: the
                 say(f"learned correction not learned: {exc}")  # parameters' outcome stands
     except (Cancelled, KeyboardInterrupt) as exc:

@@ -85,11 +85,13 @@ def fit_correction(fit_shots: list[Shot], heldout: list[Shot], fit_physics_m: np
 
 
 def learn_beside(rig, rig_path, fit_shots: list[Shot], heldout: list[Shot], *, kind: str = DEFAULT_KIND, plant: str = "",
-                 progress=None) -> CorrectionFit:
+                 previous: bool = True, progress=None) -> CorrectionFit:
     """Learn the correction of the model ``rig`` plans on (``SkinPredictor.for_rig``: its calibration, if any) from
     the shots, validate it on ``heldout`` against the correction beside ``rig_path`` when that one applies to this
     model (else against the physics alone), and write it there (``<rig stem>.correction.npz``, atomically) only
-    when it predicts them better. One physics solve per shot."""
+    when it predicts them better. ``previous``: with the actuations kept beside the correction too (earlier
+    calibrations' and jobs', ``load_correction_shots``; their physics solved again if it was another model's).
+    One physics solve per new shot."""
     from optimizer_service.skinmodel.predictor import SkinPredictor
 
     say = progress or (lambda s: None)
@@ -103,8 +105,23 @@ def learn_beside(rig, rig_path, fit_shots: list[Shot], heldout: list[Shot], *, k
         say(note)
     t0 = time.process_time()
     fit_m, held_m = physics_points(physics, fit_shots), physics_points(physics, heldout)
-    solve_s = time.process_time() - t0
     meta = {"model": model_key(rig), "kind": kind, "plant": plant, "created": _now()}
+    if previous:
+        try:
+            kept = load_correction_shots(rig, rig_path)
+        except CalibrationError as exc:
+            kept = None
+            say(f"{exc}: learning from this sequence alone")
+        if kept is not None:
+            same = kept.model == meta["model"]
+            new = fit_shots + heldout
+            kf, kfm = _unseen(kept.fit, kept.fit_physics_m if same else None, new, physics)
+            kh, khm = _unseen(kept.heldout, kept.held_physics_m if same else None, new, physics)
+            say(f"with {len(kf)} + {len(kh)} held-out actuations kept from earlier calibrations and jobs"
+                + ("" if same else " (another model's: its physics solved again)"))
+            fit_shots, fit_m = _recent(kf + fit_shots, np.concatenate([kfm, fit_m]), MAX_JOB_SHOTS)
+            heldout, held_m = _recent(kh + heldout, np.concatenate([khm, held_m]), MAX_JOB_SHOTS)
+    solve_s = time.process_time() - t0
     res = fit_correction(fit_shots, heldout, fit_m, held_m, mask, rig.min_kpa(), rig.max_kpa(), kind=kind,
                          current=current, meta=meta)
     what = "the correction in use" if current is not None else "the physics alone"
@@ -194,6 +211,18 @@ def load_correction_shots(rig, rig_path) -> CorrectionData | None:
 
 
 # ---- the refit after a job --------------------------------------------------------------------------------
+
+def _unseen(shots: list[Shot], physics_m, new: list[Shot], physics) -> tuple[list[Shot], np.ndarray]:
+    """The kept ``shots`` that are not among ``new`` (the same measurement passed again), with the physics' samples
+    (``physics_m``, or solved again when None: another model's)."""
+    keep = [i for i, s in enumerate(shots) if not any(np.array_equal(s.pressure_kpa, t.pressure_kpa)
+                                                       and np.array_equal(s.points_m, t.points_m) for t in new)]
+    chosen = [shots[i] for i in keep]
+    n = len(shots[0].points_m) if shots else 0
+    if physics_m is None:
+        return chosen, physics_points(physics, chosen).reshape(len(chosen), n, 3)
+    return chosen, np.asarray(physics_m)[keep].reshape(len(chosen), n, 3)
+
 
 def _recent(shots: list[Shot], physics_m: np.ndarray, most: int) -> tuple[list[Shot], np.ndarray]:
     """The designed shots and at most ``most`` of the latest jobs' (the oldest jobs' go first)."""

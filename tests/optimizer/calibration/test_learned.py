@@ -96,9 +96,14 @@ def test_the_correction_beside_the_rig_file_is_what_the_model_plans_on(family, t
     assert mean_error_mm(physics_points(pred, held), held, mask)[0] == pytest.approx(first.heldout_after_mm)
     # a refit from less data predicts worse: the file is left as it was
     before = path.read_bytes()
-    worse = learn_beside(loaded(), rig_file, fit_shots[:FEW], held)
+    worse = learn_beside(loaded(), rig_file, fit_shots[:FEW], held, previous=False)
     assert not worse.adopt and worse.heldout_current_mm == pytest.approx(first.heldout_after_mm)
     assert path.read_bytes() == before
+    # a new calibration learns with the actuations kept from the earlier one (the same ones passed again count once)
+    said = []
+    again = learn_beside(loaded(), rig_file, held[:1] + fit_shots[:FEW], held[1:], progress=said.append)
+    assert again.correction.n_data == N_DESIGN + 1 and again.correction.meta["actuations_heldout"] == len(held) - 1, said
+    assert f"with {N_DESIGN - FEW} + 0 held-out actuations kept from earlier calibrations" in " ".join(said), said
     # on another model (a calibration adopted since) it no longer applies: the physics alone, and why
     cal = msgspec.convert({"rig": rig.name, "chambers": rig.chamber_names, "nodes": 300, "created": "2026-01-01T00:00:00Z",
                            "gain": [1.0] * rig.k, "offset_kpa": [0.0] * rig.k, "footprint_shift_mm": [[0.0, 0.0]] * rig.k,
@@ -180,7 +185,8 @@ def test_a_run_folder_keeps_the_correction_its_job_plans_on(family, tmp_path):
     target = Mesh(np.zeros((3, 3)), np.array([[0, 1, 2]], np.int32), "t")
     run = RunFolder.create(tmp_path / "runs", spec, started, target)
     assert json.loads((run.path / "rig.json").read_text())["correction_file"] == "model/correction.npz"
-    since = learn_beside(coarse(load_rig(rig_file, calibration=True)), rig_file, fit_shots[:FEW], held[:1])
+    since = learn_beside(coarse(load_rig(rig_file, calibration=True)), rig_file, fit_shots[:FEW], held[:1],
+                         previous=False)
     save_correction(rig_file, since.correction)  # another correction beside the rig file since the job started
     assert correction_path(rig_file).read_bytes() != planned_on
     again = RunFolder(run.path).rig()
