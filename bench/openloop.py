@@ -45,6 +45,18 @@ from simulation.world import mannequin_for  # noqa: E402
 SOLVE_SEED_OFFSET = 500  # the open-loop solve's plant: another noise draw than the data's
 
 
+def learn_correction(shipped, model, plant_rig, physics, n: int, seed: int, heldout: int):
+    """The default correction (``calibration.learned.fit_correction``) learned on ``physics`` from a fresh plant
+    of ``plant_rig`` (noise seed ``seed + n``) driven through ``design(shipped, n, seed)``, ``heldout`` held out."""
+    sampler = Sampler(shipped.roi)
+    plant = SimPlant(model, plant_rig=plant_rig, seed=seed + n)
+    fit_shots = measure(plant, sampler, design(shipped, n, seed), "fit")
+    held = measure(plant, sampler, heldout_design(shipped, heldout, seed), "held-out")
+    mask = facing_samples(shipped, mannequin_for(model))
+    return fit_correction(fit_shots, held, physics_points(physics, fit_shots), physics_points(physics, held), mask,
+                          shipped.min_kpa(), shipped.max_kpa())
+
+
 def run_variant(args, shipped, seed: int, out: Path) -> dict:
     name = f"cablenet{seed}"
     path = out / f"{name}.json"
@@ -55,17 +67,10 @@ def run_variant(args, shipped, seed: int, out: Path) -> dict:
     mesh = load_target(args.body)
     best = reach_row(model, plant_rig, name, args.body, mesh, out, pose_mode=args.pose_mode)
     physics = SkinPredictor(model)
-    mask = facing_samples(shipped, mannequin_for(model))
-    sampler = Sampler(shipped.roi)
-    lo, hi = shipped.min_kpa(), shipped.max_kpa()
     rows = []
     for n in (int(x) for x in args.sizes.split(",")):
         t0 = time.perf_counter()
-        plant = SimPlant(model, plant_rig=plant_rig, seed=args.seed + n)
-        fit_shots = measure(plant, sampler, design(shipped, n, args.seed), "fit")
-        held = measure(plant, sampler, heldout_design(shipped, args.heldout, args.seed), "held-out")
-        cf = fit_correction(fit_shots, held, physics_points(physics, fit_shots), physics_points(physics, held), mask,
-                            lo, hi)
+        cf = learn_correction(shipped, model, plant_rig, physics, n, args.seed, args.heldout)
         predictor = CorrectedPredictor(physics, cf.correction)
         solver, sampler = setup_solver(model, mesh, open_loop=True, verify_scan=True, predictor=predictor,
                                        pose_mode=args.pose_mode)

@@ -185,32 +185,36 @@ class TimedPlant:
     """Wraps a plant: time spent in it (the stand-in for the rig's settling) and the trials asked."""
 
     def __init__(self, plant):
-        self.plant, self.plant_s, self.trials = plant, 0.0, []
+        self.plant, self.plant_s, self.plant_cpu_s, self.trials = plant, 0.0, 0.0, []
 
     @property
     def actuations(self):
         return self.plant.actuations
 
     def actuate(self, a):
-        t = time.perf_counter()
+        t, cpu = time.perf_counter(), time.process_time()
         self.trials.append(np.array(a, float))
         m = self.plant.actuate(a)
         self.plant_s += time.perf_counter() - t
+        self.plant_cpu_s += time.process_time() - cpu
         return m
 
 
 def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str, mesh: Mesh, best: dict,
-              seed: int, pose_mode=None, setpoint_kpa=None, history: bool = True, undershoot_kpa: float = 0.0) -> dict:
+              seed: int, pose_mode=None, setpoint_kpa=None, history: bool = True, undershoot_kpa: float = 0.0,
+              predictor=None) -> dict:
+    """One solve of ``solver_name`` on a fresh plant, scored on its truth. ``predictor``: what ``model`` plans on
+    (default: the rig's own, ``predictor_for_rig``)."""
     sim = SimPlant(model_rig, plant_rig=plant_rig, seed=seed, undershoot_kpa=undershoot_kpa)
     if not history:  # the plant without its pressure hysteresis and drift: it then answers as its truth does
         sim.history = None
     plant = TimedPlant(sim)
     budget = BUDGET.get(solver_name, 60)
-    t0 = time.perf_counter()
+    t0, cpu0 = time.perf_counter(), time.process_time()
     base_solver = "gds" if solver_name in ("dfols", "bobyqa") else solver_name
     kw = {"incremental_step": 1.5} if solver_name == "incremental" else {}
     solver, sampler = setup_solver(model_rig, mesh, solver=base_solver, max_actuations=budget, pose_mode=pose_mode,
-                                   **kw)
+                                   predictor=predictor, **kw)
     if solver_name in ("dfols", "bobyqa"):
         measured, state, reason, pose_mode = _dfo(solver_name, solver, sampler, plant, model_rig, budget)
         a_opt = measured["a"]
@@ -218,8 +222,9 @@ def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str
         out = drive(solver, plant, sampler)
         res = out.result
         state, reason, a_opt, pose_mode = out.state, out.reason, res.a_opt_kpa, res.pose_mode
-        measured = {"mean": res.mean_err_mm, "max": res.max_err_mm, "extra": res.extra}
-    wall = time.perf_counter() - t0
+        measured = {"mean": res.mean_err_mm, "max": res.max_err_mm, "extra": res.extra,
+                    "kinds": [h.kind for h in res.history], "D": [h.D for h in res.history]}
+    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     objective = solver.objective
     if not objective.mask.any():
         objective.restrict_to_target(np.eye(4))
@@ -237,6 +242,7 @@ def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str
            "ratio": final_mean / b if b > 0 else float("nan"), "true_errors_mm": errors,
            "to_1.10": first_within(errors, 1.10 * b), "to_1.05": first_within(errors, 1.05 * b),
            "wall_s": wall, "plant_s": plant.plant_s, "compute_s": wall - plant.plant_s,
+           "compute_cpu_s": cpu - plant.plant_cpu_s,
            "hardware_s": len(plant.trials) * HARDWARE_S_PER_ACTUATION + (wall - plant.plant_s),
            "trials_inside_limits": bool(np.all(trials >= model_rig.min_kpa() - 1e-12)
                                         and np.all(trials <= model_rig.max_kpa() + 1e-12))}
@@ -252,6 +258,10 @@ def solve_row(solver_name: str, model_rig, plant_rig, plant_name: str, body: str
         row["model_solves"] = measured["extra"].get("model_solves", 0)
         row["noise_mm"] = measured["extra"].get("noise_mm")
         row["scan_noise_mm"] = measured["extra"].get("scan_noise_mm")  # σ from the scatter between two captures
+        row["gains"] = measured["extra"].get("predicted")  # per step: the predicted and the measured gain of D
+        row["model_match"] = measured["extra"].get("model_match")  # the model's mismatch where a stop was weighed
+    if measured.get("kinds"):  # what each actuation was for, and its D as measured under the pose of its time
+        row["kinds"], row["measured_D_mm2"] = measured["kinds"], measured["D"]
     return row
 
 
