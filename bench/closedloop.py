@@ -124,17 +124,21 @@ def table(dirs) -> int:
                   f"{r['reason'][:70]} |")
     print()
     print(f"| targets | model | cases | median actuations to {WITHIN}× + {ALLOW_MM} mm | reached it | median final "
-          "ratio | final ≤ 1.05× | median actuations used | median planning CPU s |")
-    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
+          "ratio | final ≤ 1.05× | median actuations used | median planning CPU s | to 1.05× fewer / same / more "
+          "than physics (same case) |")
+    print("| --- | --- | ---: | ---: | ---: | ---: | ---: | ---: | ---: | ---: |")
     for kind in ("bodies", "reachable"):
         for m in models:
             rs = [r for r in rows if r["model"] == m and r["body"].startswith("reach") == (kind == "reachable")]
             if not rs:
                 continue
+            base = [cases[(r["plant"], r["body"])].get(PHYSICS) for r in rs]
+            diff = [np.sign(counted(r) - counted(b)) for r, b in zip(rs, base) if b is not None]
+            vs = "—" if m == PHYSICS else f"{diff.count(-1)} / {diff.count(0)} / {diff.count(1)}"
             print(f"| {kind} | {m} | {len(rs)} | {np.median([counted(r) for r in rs]):.1f} | "
                   f"{sum(to_within(r) is not None for r in rs)}/{len(rs)} | {np.median([r['ratio'] for r in rs]):.3f} | "
                   f"{sum(r['ratio'] <= WITHIN for r in rs)}/{len(rs)} | {np.median([r['actuations'] for r in rs]):.1f} | "
-                  f"{np.median([r['compute_cpu_s'] for r in rs]):.0f} |")
+                  f"{np.median([r['compute_cpu_s'] for r in rs]):.0f} | {vs} |")
     print(f"\nA target never brought within the bound counts as the budget + 1 ({BUDGET[SOLVER] + 1}) in the medians.")
     return 0
 
