@@ -18,6 +18,11 @@ truth (``SkinPredictor.for_plant``). One JSON per plant in OUT; ``table`` prints
 
     nice .venv/bin/python bench/learned.py run --plants sim --variants 1-4 --sizes 5,9,14,20 --nodes 600 --out /tmp/learned
     .venv/bin/python bench/learned.py table /tmp/learned
+    .venv/bin/python bench/learned.py table /tmp/learned --compact physics,fitted,learned:response
+
+A plant whose JSON is in OUT is not run again; the shots of each (plant, n) are kept in OUT/data and reused, so
+a second run with other ``--kinds`` or ``--fit-sizes`` into a new OUT whose ``data`` links to the first's
+measures no plant again.
 """
 
 from __future__ import annotations
@@ -78,6 +83,8 @@ def run_plant(args, shipped, name: str, plant_rig, out: Path) -> dict:
     path = out / f"{name}.json"
     if path.exists():
         return json.loads(path.read_text())
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    reused = []
     model = at_nodes(shipped, args.nodes)
     physics = SkinPredictor(model)
     truth = SkinPredictor.for_plant(shipped, plant_rig)
@@ -98,6 +105,7 @@ def run_plant(args, shipped, name: str, plant_rig, out: Path) -> dict:
                 fit_shots = [Shot(a, p, f"fit {i + 1}") for i, (a, p) in enumerate(zip(z["fit_a"], z["fit_m"]))]
                 held = [Shot(a, p, f"held-out {i + 1}") for i, (a, p) in enumerate(zip(z["held_a"], z["held_m"]))]
                 phys_fit = z["phys_fit"]
+            reused.append(n)
         else:
             plant = SimPlant(shipped, plant_rig=plant_rig, seed=args.seed + n)
             fit_shots = measure(plant, sampler, design(shipped, n, args.seed), "fit")
@@ -131,7 +139,8 @@ def run_plant(args, shipped, name: str, plant_rig, out: Path) -> dict:
     # the floor: a perfect model of the plant's truth against its scans (noise, hysteresis, drift)
     floor = mean_error_mm(truth_held, held, mask)[0]
     result = {"plant": name, "rows": rows, "scan_floor_mm": floor, "nodes": args.nodes, "heldout": args.heldout,
-              "seed": args.seed, "load_average": os.getloadavg(), "samples_counted": int(mask.sum())}
+              "seed": args.seed, "load_average": os.getloadavg(), "samples_counted": int(mask.sum()),
+              "wall_s": time.perf_counter() - wall0, "cpu_s": time.process_time() - cpu0, "shots_reused_n": reused}
     path.write_text(json.dumps(result, indent=1))
     return result
 
@@ -149,9 +158,12 @@ def run(args) -> int:
     for seed in parse_seeds(args.variants):
         plants[f"cablenet-{seed}"] = variant_rig(shipped, seed)
     for name, plant_rig in plants.items():
-        t0 = time.perf_counter()
-        run_plant(args, shipped, name, plant_rig, out)
-        print(f"{name}: {time.perf_counter() - t0:.0f} s wall", flush=True)
+        res = run_plant(args, shipped, name, plant_rig, out)
+        if "wall_s" not in res:
+            print(f"{name}: already in {out}", flush=True)
+        else:
+            print(f"{name}: {res['wall_s']:.0f} s wall, {res['cpu_s']:.0f} s CPU, load {res['load_average'][0]:.1f}"
+                  + (f", shots of n = {res['shots_reused_n']} reused" if res["shots_reused_n"] else ""), flush=True)
     return 0
 
 
@@ -171,6 +183,49 @@ def table(dirs) -> int:
     return 0
 
 
+def merged(dirs) -> dict[str, dict]:
+    """Each plant's results over ``dirs``: rows by (n, model), a later directory's replacing an earlier one's."""
+    plants: dict[str, dict] = {}
+    for d in dirs:
+        for p in sorted(Path(d).glob("*.json")):
+            res = json.loads(p.read_text())
+            into = plants.setdefault(res["plant"], {"rows": {}, "scan_floor_mm": res["scan_floor_mm"]})
+            into["rows"].update({(r["n"], r["model"]): r for r in res["rows"]})
+    return plants
+
+
+def plant_order(name: str) -> tuple[str, int]:
+    """"sim" first, then the variants by seed (cablenet-2 before cablenet-10)."""
+    stem, _, seed = name.rpartition("-")
+    return (stem, int(seed)) if seed.isdigit() else ("", 0)
+
+
+def compact(dirs, models: list[str]) -> int:
+    """One row per plant, errors against the truth (mm): ``physics`` once (it does not depend on n: the same
+    held-out setpoints), every other model at each n it was measured at; a last row gives each column's range."""
+    plants = merged(dirs)
+    names = sorted(plants, key=plant_order)
+    cols = []
+    for m in models:
+        sizes = sorted({n for p in plants.values() for (n, label) in p["rows"] if label == m})
+        cols += [(m, max(sizes))] if m == "physics" and sizes else [(m, n) for n in sizes]
+    head = [m if m == "physics" else f"{m.removeprefix('learned:')} {n}" for m, n in cols]
+    print("| plant | " + " | ".join(head) + " | scan floor |")
+    print("| --- | " + " | ".join("---:" for _ in cols) + " | ---: |")
+    values: dict[tuple[str, int], list[float]] = {c: [] for c in cols}
+    for name in names:
+        cells = []
+        for c in cols:
+            r = plants[name]["rows"].get((c[1], c[0]))
+            if r is not None:
+                values[c].append(r["truth_mm"])
+            cells.append(f"{r['truth_mm']:.2f}" if r else "")
+        print(f"| {name} | " + " | ".join(cells) + f" | {plants[name]['scan_floor_mm']:.2f} |")
+    print("| range | " + " | ".join(f"{min(v):.2f}–{max(v):.2f} ({len(v)})" if v else "" for v in values.values())
+          + " | |")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = p.add_subparsers(dest="cmd", required=True)
@@ -187,8 +242,13 @@ def main(argv=None) -> int:
     r.add_argument("--out", required=True)
     t = sub.add_parser("table")
     t.add_argument("dirs", nargs="+")
+    t.add_argument("--compact", metavar="MODELS", default="",
+                   help="one row per plant, truth errors of these models, e.g. physics,fitted,learned:response "
+                        "(a plant in several DIRS: the later's rows win)")
     args = p.parse_args(argv)
-    return run(args) if args.cmd == "run" else table(args.dirs)
+    if args.cmd == "run":
+        return run(args)
+    return compact(args.dirs, args.compact.split(",")) if args.compact else table(args.dirs)
 
 
 if __name__ == "__main__":
