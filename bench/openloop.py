@@ -10,6 +10,7 @@ noise-free truth at the actuated setpoint (bench/solvers.py's ``Truth``) against
 variant in OUT.
 
     nice .venv/bin/python bench/openloop.py --variants 1-2 --sizes 9,20 --nodes 300 --out /tmp/openloop
+    .venv/bin/python bench/openloop.py --table --out /tmp/openloop
 """
 
 from __future__ import annotations
@@ -95,6 +96,30 @@ def run_variant(args, shipped, seed: int, out: Path) -> dict:
     return result
 
 
+def variant_order(path: Path) -> int:
+    return int(path.stem.removeprefix("cablenet"))
+
+
+def table(out: Path) -> int:
+    """The markdown table of every variant's JSON in ``out``, and a last row with the ratios' range per n."""
+    print("| plant | n | held-out error physics → learned, mm | predicted mean ± std, mm | measured (scan), mm "
+          "| truth, mm | best reachable, mm | ratio | wall, s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    ratios: dict[int, list[float]] = {}
+    for path in sorted(out.glob("cablenet*.json"), key=variant_order):
+        res = json.loads(path.read_text())
+        for r in res["rows"]:
+            ratios.setdefault(r["n"], []).append(r["ratio"])
+            print(f"| cablenet-{variant_order(path)} | {r['n']} | {r['heldout_physics_mm']:.2f} → "
+                  f"{r['heldout_learned_mm']:.2f} | {r['predicted_mean_mm']:.2f} ± {r['predicted_std_mm']:.2f} "
+                  f"| {r['measured_mean_mm']:.2f} | {r['true_mean_mm']:.2f} | {r['best_reachable_mm']:.2f} "
+                  f"| {r['ratio']:.3f} | {r['wall_s']:.0f} |")
+    for n, v in sorted(ratios.items()):
+        print(f"| range, n = {n} | {len(v)} variants | | | | | | {min(v):.3f}–{max(v):.3f}, median "
+              f"{float(np.median(v)):.3f}, ≤ 1.1× on {sum(x <= 1.1 for x in v)} | |")
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--variants", default="1", help="cable-net variant seeds, e.g. 1-4")
@@ -105,8 +130,11 @@ def main(argv=None) -> int:
     p.add_argument("--pose-mode", default="fixed")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", default="/tmp/openloop")
+    p.add_argument("--table", action="store_true", help="print the table of the JSONs in OUT, run nothing")
     args = p.parse_args(argv)
     out = Path(args.out)
+    if args.table:
+        return table(out)
     out.mkdir(parents=True, exist_ok=True)
     shipped = load_rig(ROOT / "deploy" / "rigs" / "sim.toml")
     for seed in parse_seeds(args.variants):
