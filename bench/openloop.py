@@ -101,22 +101,35 @@ def variant_order(path: Path) -> int:
 
 
 def table(out: Path) -> int:
-    """The markdown table of every variant's JSON in ``out``, and a last row with the ratios' range per n."""
-    print("| plant | n | held-out error physics → learned, mm | predicted mean ± std, mm | measured (scan), mm "
-          "| truth, mm | best reachable, mm | ratio | wall, s |")
-    print("|---|---|---|---|---|---|---|---|---|")
-    ratios: dict[int, list[float]] = {}
-    for path in sorted(out.glob("cablenet*.json"), key=variant_order):
-        res = json.loads(path.read_text())
-        for r in res["rows"]:
-            ratios.setdefault(r["n"], []).append(r["ratio"])
-            print(f"| cablenet-{variant_order(path)} | {r['n']} | {r['heldout_physics_mm']:.2f} → "
-                  f"{r['heldout_learned_mm']:.2f} | {r['predicted_mean_mm']:.2f} ± {r['predicted_std_mm']:.2f} "
-                  f"| {r['measured_mean_mm']:.2f} | {r['true_mean_mm']:.2f} | {r['best_reachable_mm']:.2f} "
-                  f"| {r['ratio']:.3f} | {r['wall_s']:.0f} |")
-    for n, v in sorted(ratios.items()):
-        print(f"| range, n = {n} | {len(v)} variants | | | | | | {min(v):.3f}–{max(v):.3f}, median "
-              f"{float(np.median(v)):.3f}, ≤ 1.1× on {sum(x <= 1.1 for x in v)} | |")
+    """One row per variant of OUT: the best reachable, then for each n the correction's held-out error (physics →
+    learned), the predicted error ± its std against the truth's at the actuated setpoint, and the ratio; a last
+    row with each n's ratios (range, median, how many within the issue's 1.1×)."""
+    results = [json.loads(p.read_text()) for p in sorted(out.glob("cablenet*.json"), key=variant_order)]
+    sizes = sorted({r["n"] for res in results for r in res["rows"]})
+    print("| plant | best reachable, mm | " + " | ".join(
+        f"n = {n}: held-out, mm | predicted → truth, mm | ratio" for n in sizes) + " |")
+    print("| --- | ---: | " + " | ".join("--- | --- | ---:" for _ in sizes) + " |")
+    ratios: dict[int, list[float]] = {n: [] for n in sizes}
+    for res in results:
+        rows = {r["n"]: r for r in res["rows"]}
+        cells = []
+        for n in sizes:
+            r = rows.get(n)
+            if r is None:
+                cells += ["", "", ""]
+                continue
+            ratios[n].append(r["ratio"])
+            cells += [f"{r['heldout_physics_mm']:.2f} → {r['heldout_learned_mm']:.2f}",
+                      f"{r['predicted_mean_mm']:.2f} ± {r['predicted_std_mm']:.2f} → {r['true_mean_mm']:.2f}",
+                      f"{r['ratio']:.3f}"]
+        print(f"| cablenet-{variant_order(Path(res['plant']))} | {res['best']['mean_mm']:.2f} | "
+              + " | ".join(cells) + " |")
+    cells = []
+    for n in sizes:
+        v = ratios[n]
+        cells += ["", "", f"{min(v):.3f}–{max(v):.3f}, median {float(np.median(v)):.3f}, "
+                          f"≤ 1.1× {sum(x <= 1.1 for x in v)}/{len(v)}" if v else ""]
+    print("| range | | " + " | ".join(cells) + " |")
     return 0
 
 
