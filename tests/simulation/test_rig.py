@@ -77,7 +77,8 @@ def test_rig_process_publishes_the_surface_and_answers_status(router, tmp_path, 
         sub.undeclare()
     finally:
         session.close()
-        proc.signal(signal.SIGTERM)
+        # one SIGTERM (stop() sends it): a second one that lands while the interpreter finalises meets the
+        # default handler CPython restores there, and the process dies of it (-15) instead of exiting 0
         assert proc.stop() == 0, proc.output
     assert not link.exists()  # the emulator removes its link on the way out
 
