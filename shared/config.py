@@ -142,6 +142,11 @@ class RoiConfig(Section):
         for name in ("x_range_m", "y_range_m", "z_range_m"):
             _check_range(name, getattr(self, name))
 
+    @property
+    def n_samples(self) -> int:
+        """How many samples a scan or a prediction of the RoI has (``sample_grid``'s u × v)."""
+        return int(np.prod(self.sample_grid))
+
     def to_uv(self, points_m: np.ndarray) -> np.ndarray:
         """Mannequin-frame points (N, 3) → (N, 2) (u, v)."""
         p = np.asarray(points_m, dtype=np.float64)

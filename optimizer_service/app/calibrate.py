@@ -7,7 +7,6 @@ import math
 from pathlib import Path
 from typing import Callable
 
-import numpy as np
 
 from shared.cliargs import writable_folder
 from shared.config import RIG_HELP, RigConfig, calibration_path
@@ -148,7 +147,7 @@ def main(argv: list[str] | None = None) -> int:
         if why := writable_folder(keep.parent):
             raise MannequinError(f"--rig {args.rig}: the calibration is kept beside it as {keep}, but {why}; "
                                  "copy the rig file to a folder you can write")
-        n_samples = int(np.prod(rig.roi.sample_grid))
+        n_samples = rig.roi.n_samples
         fit_shots, held = [], []
         for d in args.from_runs:
             f, h = split_runs(shots_from_run(rig, d, n_samples))

@@ -443,7 +443,7 @@ def fit(rig: RigConfig, fit_shots: list[Shot], heldout: list[Shot], *, nodes: in
     if len(fit_shots) < 2 or not heldout:
         raise CalibrationError(f"need at least 2 actuations to fit and 1 held out, have {len(fit_shots)} and "
                                f"{len(heldout)}")
-    n_samples = int(np.prod(rig.roi.sample_grid))
+    n_samples = rig.roi.n_samples
     for s in list(fit_shots) + list(heldout):
         check_shot(rig, s, n_samples)
     # identifiability: the candidates' columns beside the fitted ones, at the model's values; the same

@@ -21,7 +21,7 @@ from shared.config import correction_path
 from shared.files import write_atomic
 from shared.units import MM_PER_M
 from optimizer_service.calibration.fit import CalibrationError, Shot, check_shot, mean_error_mm, shots_from_run, split_runs
-from optimizer_service.calibration.store import MAX_JOB_SHOTS, adoption, is_job_shot, record_refit
+from optimizer_service.calibration.store import MAX_JOB_SHOTS, adoption, is_job_shot, kept_by_refit, record_refit
 from optimizer_service.skinmodel.learned import DEFAULT_KIND, Correction, CorrectionError, learn, load_correction, model_key, save_correction
 
 
@@ -119,8 +119,8 @@ def learn_beside(rig, rig_path, fit_shots: list[Shot], heldout: list[Shot], *, k
             kh, khm = _unseen(kept.heldout, kept.held_physics_m if same else None, new, physics)
             say(f"with {len(kf)} + {len(kh)} held-out actuations kept from earlier calibrations and jobs"
                 + ("" if same else " (another model's: its physics solved again)"))
-            fit_shots, fit_m = _recent(kf + fit_shots, np.concatenate([kfm, fit_m]), MAX_JOB_SHOTS)
-            heldout, held_m = _recent(kh + heldout, np.concatenate([khm, held_m]), MAX_JOB_SHOTS)
+            fit_shots, fit_m = _recent(kf + fit_shots, np.concatenate([kfm, fit_m]))
+            heldout, held_m = _recent(kh + heldout, np.concatenate([khm, held_m]))
     solve_s = time.process_time() - t0
     res = fit_correction(fit_shots, heldout, fit_m, held_m, mask, rig.min_kpa(), rig.max_kpa(), kind=kind,
                          current=current, meta=meta)
@@ -198,7 +198,7 @@ def load_correction_shots(rig, rig_path) -> CorrectionData | None:
             src, model = z["source"], str(z["model"])
     except (OSError, ValueError, KeyError) as exc:
         raise CalibrationError(f"{path}: unreadable: {exc}") from None
-    n = int(np.prod(rig.roi.sample_grid))
+    n = rig.roi.n_samples
     if not (len(p) == len(pts) == len(phys) == len(held) == len(src)) or phys.shape[1:] != (n, 3) \
             or not np.all(np.isfinite(phys)):
         raise CalibrationError(f"{path}: arrays of inconsistent shape or not finite")
@@ -224,11 +224,9 @@ def _unseen(shots: list[Shot], physics_m, new: list[Shot], physics) -> tuple[lis
     return chosen, np.asarray(physics_m)[keep].reshape(len(chosen), n, 3)
 
 
-def _recent(shots: list[Shot], physics_m: np.ndarray, most: int) -> tuple[list[Shot], np.ndarray]:
-    """The designed shots and at most ``most`` of the latest jobs' (the oldest jobs' go first)."""
-    designed = [i for i, s in enumerate(shots) if not is_job_shot(s)]
-    jobs = [i for i, s in enumerate(shots) if is_job_shot(s)][-most:] if most > 0 else []
-    keep = designed + jobs
+def _recent(shots: list[Shot], physics_m: np.ndarray) -> tuple[list[Shot], np.ndarray]:
+    """The shots a refit keeps (``store.kept_by_refit``) and the physics' samples at each."""
+    keep = kept_by_refit(shots)
     return [shots[i] for i in keep], physics_m[keep].reshape(len(keep), *physics_m.shape[1:])
 
 
@@ -259,13 +257,13 @@ def refit_correction_after_job(rig, rig_path: str | Path, run_dir: str | Path, *
             raise CalibrationError(f"{correction_shots_path(rig_path)}: "
                                    + ("missing" if kept is None else "kept for another model of the rig")
                                    + " (mannequin calibrate --correction keeps the data a refit starts from)")
-        job = shots_from_run(rig, run_dir, int(np.prod(rig.roi.sample_grid)))
+        job = shots_from_run(rig, run_dir, rig.roi.n_samples)
         job_m = physics_points(SkinPredictor.for_rig(rig), job)
         jf, jh = split_runs(list(range(len(job))))
         fit_shots, fit_m = _recent(kept.fit + [job[i] for i in jf],
-                                   np.concatenate([kept.fit_physics_m, job_m[jf]]), MAX_JOB_SHOTS)
+                                   np.concatenate([kept.fit_physics_m, job_m[jf]]))
         held, held_m = _recent(kept.heldout + [job[i] for i in jh],
-                               np.concatenate([kept.held_physics_m, job_m[jh]]), MAX_JOB_SHOTS)
+                               np.concatenate([kept.held_physics_m, job_m[jh]]))
         say(f"correction refit: {len(fit_shots)} actuations to learn from ({len(jf)} from {Path(run_dir).name}), "
             f"{len(held)} held out")
         meta = dict(current.meta, created=_now(), runs=[*current.meta.get("runs", []), str(run_dir)][-MAX_JOB_SHOTS:],

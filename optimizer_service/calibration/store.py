@@ -161,7 +161,7 @@ def load_shots(rig: RigConfig, rig_path: str | Path) -> tuple[list[Shot], list[S
             p, pts, held, src = z["pressure_kpa"], z["points_m"], z["heldout"], z["source"]
     except (OSError, ValueError, KeyError) as exc:
         raise CalibrationError(f"{path}: unreadable: {exc}") from None
-    n = int(np.prod(rig.roi.sample_grid))
+    n = rig.roi.n_samples
     shots = [Shot(p[i], pts[i], str(src[i])) for i in range(len(p))]
     for s in shots:
         check_shot(rig, s, n)
@@ -170,6 +170,13 @@ def load_shots(rig: RigConfig, rig_path: str | Path) -> tuple[list[Shot], list[S
 
 def is_job_shot(s: Shot) -> bool:
     return " actuation " in s.source and not s.source.startswith(("fit ", "held-out "))
+
+
+def kept_by_refit(shots: list[Shot], most: int = MAX_JOB_SHOTS) -> list[int]:
+    """Indices of the ``shots`` a refit keeps: every designed one, and the latest ``most`` of the jobs' (the oldest
+    jobs' go first once there are too many)."""
+    jobs = [i for i, s in enumerate(shots) if is_job_shot(s)]
+    return [i for i, s in enumerate(shots) if not is_job_shot(s)] + (jobs[-most:] if most > 0 else [])
 
 
 def fitted_groups(cal: Calibration | None) -> tuple[str, ...]:
@@ -228,12 +235,11 @@ def refit_after_job(rig: RigConfig, rig_path: str | Path, run_dir: str | Path, *
     cal = rig.calibration
 
     def attempt(entry: dict) -> None:
-        n = int(np.prod(rig.roi.sample_grid))
+        n = rig.roi.n_samples
         job = shots_from_run(rig, run_dir, n)
         old_fit, old_held = load_shots(rig, rig_path)
         jf, jh = split_runs(job)
-        # the oldest jobs' shots go first once there are too many (the designed sequence stays)
-        kept_fit = [s for s in old_fit if not is_job_shot(s)] + [s for s in old_fit if is_job_shot(s)][-MAX_JOB_SHOTS:]
+        kept_fit = [old_fit[i] for i in kept_by_refit(old_fit)]
         fit_shots, held = kept_fit + jf, old_held + jh
         if len(fit_shots) < 2 or not held:
             raise CalibrationError(f"too little data to refit ({len(fit_shots)} to fit, {len(held)} held out)")

@@ -487,9 +487,9 @@ def load_correction(rig) -> tuple[Correction | None, str]:
     if corr.meta.get("model") != model_key(rig):
         return None, (f"learned correction {path} was learned on another model of the rig (a calibration adopted "
                       "since?): planning on the physics alone until `mannequin calibrate --correction` learns a new one")
-    if corr.lo_kpa.size != rig.k or corr.n_samples != int(np.prod(rig.roi.sample_grid)):
+    if corr.lo_kpa.size != rig.k or corr.n_samples != rig.roi.n_samples:
         raise CorrectionError(f"learned correction {path}: {corr.lo_kpa.size} chambers and {corr.n_samples} samples, "
-                              f"the rig has {rig.k} and {int(np.prod(rig.roi.sample_grid))}")
+                              f"the rig has {rig.k} and {rig.roi.n_samples}")
     return corr, ""
 
 

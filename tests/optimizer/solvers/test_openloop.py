@@ -151,4 +151,4 @@ def test_the_logged_prediction_is_never_taken_for_a_scan(learned, tmp_path):
     run.append(rec)
     assert [a.kind for a in RunFolder(run.path).actuations()] == [OPEN_LOOP_KIND] and RunFolder(run.path).spec().open_loop
     with pytest.raises(CalibrationError, match="no scanned actuation"):
-        shots_from_run(rig, run.path, int(np.prod(rig.roi.sample_grid)))
+        shots_from_run(rig, run.path, rig.roi.n_samples)
