@@ -104,8 +104,9 @@ def calibrate_parser():
                               "either the parameters or the correction were adopted")
     learned.add_argument("--correction-only", action="store_true",
                          help="learn only the correction, on the model as it is (its calibration, if any): no "
-                              "parameter fit. On a rig built differently from its model the correction alone "
-                              "predicts as well as both for a twentieth of the CPU (docs/BENCHMARKS.md)")
+                              "parameter fit. On the cable-net test plants, built differently from the model, the "
+                              "correction alone predicted within a median 0.07 mm of both, for a seventh of the "
+                              "calibration's CPU (docs/BENCHMARKS.md)")
     p.add_argument("--forget", action="store_true",
                    help="with --correction(-only): learn it from this sequence (and --from-runs) alone, not with the "
                         "actuations kept beside the correction from earlier calibrations and jobs (the rig was rebuilt)")
